@@ -1,0 +1,101 @@
+"""Behaviour-policy training: online SAC (stable-baselines3) in an lmap environment.
+
+Resumable: every ``--checkpoint-every`` steps it writes the SB3 model and replay buffer (to resume),
+a small numpy actor (``actors/step_NNNNNNNN.npz``, kept for dataset rebuilding) and one JSON line of
+evaluation results to ``progress.jsonl``. Running the same command again continues where it stopped.
+Needs the ``train`` extra (torch and stable-baselines3); one torch thread, since two threads on two
+shared cores are many times slower.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from .policy import ActorPolicy
+
+
+@dataclass
+class EvalResult:
+    deterministic: list[float]
+    stochastic: list[float]
+    lengths: list[int]
+
+
+def evaluate_actor(policy: ActorPolicy, env_id: str, episodes: int, seed: int) -> EvalResult:
+    """Episodes with the deterministic (tanh(mu)) and the sampled actor, seeds seed, seed+1, ..."""
+    env = gym.make(env_id)
+    det, sto, lengths = [], [], []
+    for mode in ("deterministic", "stochastic"):
+        for k in range(episodes):
+            rng = None if mode == "deterministic" else np.random.default_rng(seed + k)
+            obs, _ = env.reset(seed=seed + k)
+            total, steps, done = 0.0, 0, False
+            while not done:
+                action, _ = policy.act(obs, rng)
+                obs, reward, terminated, truncated, _ = env.step(action)
+                total += float(reward)
+                steps += 1
+                done = terminated or truncated
+            (det if mode == "deterministic" else sto).append(total)
+            lengths.append(steps)
+    env.close()
+    return EvalResult(det, sto, lengths)
+
+
+def train_sac(env_id: str, run_dir: Path, total_steps: int, seed: int, checkpoint_every: int,
+              eval_episodes: int, learning_starts: int) -> None:
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    torch.set_num_threads(1)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "actors").mkdir(exist_ok=True)
+    model_path, buffer_path = run_dir / "model.zip", run_dir / "replay_buffer.pkl"
+    env = gym.make(env_id)
+    env.reset(seed=seed)
+
+    if model_path.exists() and buffer_path.exists():
+        model = SAC.load(model_path, env=env, device="cpu")
+        model.load_replay_buffer(buffer_path)
+        print(f"resuming {run_dir} at step {model.num_timesteps}", flush=True)
+    else:
+        model = SAC("MlpPolicy", env, seed=seed, learning_starts=learning_starts, device="cpu", verbose=0)
+        (run_dir / "config.json").write_text(json.dumps({
+            "env_id": env_id, "seed": seed, "total_steps": total_steps, "learning_starts": learning_starts,
+            "checkpoint_every": checkpoint_every, "eval_episodes": eval_episodes, "algorithm": "SAC (stable-baselines3 defaults)",
+        }, indent=2))
+
+    started = time.time()
+    start_steps = model.num_timesteps
+
+    class Checkpoint(BaseCallback):
+        def _on_step(self) -> bool:
+            step = self.model.num_timesteps
+            if step % checkpoint_every == 0:
+                meta = {"env_id": env_id, "seed": seed, "sac_steps": step}
+                actor = ActorPolicy.from_sb3(self.model, meta)
+                actor.save(run_dir / "actors" / f"step_{step:08d}.npz")
+                result = evaluate_actor(actor, env_id, eval_episodes, seed=10_000 + step)
+                self.model.save(model_path)
+                self.model.save_replay_buffer(buffer_path)
+                rate = (step - start_steps) / max(time.time() - started, 1e-9)
+                line = {"step": step, "wall_s": round(time.time() - started, 1), "steps_per_s": round(rate, 1),
+                        "det_mean": float(np.mean(result.deterministic)), "sto_mean": float(np.mean(result.stochastic)),
+                        "det_returns": result.deterministic, "sto_returns": result.stochastic,
+                        "mean_length": float(np.mean(result.lengths))}
+                with open(run_dir / "progress.jsonl", "a") as f:
+                    f.write(json.dumps(line) + "\n")
+                print(f"[{env_id}] step {step:>8} | {rate:5.1f} steps/s | return det {line['det_mean']:8.1f} "
+                      f"sto {line['sto_mean']:8.1f} | len {line['mean_length']:.0f}", flush=True)
+            return True
+
+    remaining = total_steps - model.num_timesteps
+    if remaining > 0:
+        model.learn(total_timesteps=remaining, callback=Checkpoint(), reset_num_timesteps=False)

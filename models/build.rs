@@ -1,0 +1,7 @@
+// Gives every binary, test and bench of this crate an rpath to libtorch, so that nothing needs
+// LD_LIBRARY_PATH at run time. torch-sys exports its library folder as DEP_TCH_LIBTORCH_LIB.
+fn main() {
+    if let Some(lib) = std::env::var_os("DEP_TCH_LIBTORCH_LIB") {
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.to_string_lossy());
+    }
+}
