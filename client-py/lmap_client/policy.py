@@ -64,7 +64,7 @@ class ActorPolicy:
         np.savez_compressed(path, **arrays)
 
     @classmethod
-    def load(cls, path: str | Path) -> "ActorPolicy":
+    def load(cls, path: str | Path) -> ActorPolicy:
         with np.load(path) as z:
             n_hidden = sum(1 for k in z.files if k.startswith("hidden") and k.endswith(".weight"))
             layers = [(z[f"hidden{i}.weight"], z[f"hidden{i}.bias"]) for i in range(n_hidden)]
@@ -72,11 +72,11 @@ class ActorPolicy:
             return cls(layers, (z["mu.weight"], z["mu.bias"]), (z["log_std.weight"], z["log_std.bias"]), meta)
 
     @classmethod
-    def from_sb3(cls, model, meta: dict | None = None) -> "ActorPolicy":
+    def from_sb3(cls, model, meta: dict | None = None) -> ActorPolicy:
         """Export the actor of a stable-baselines3 SAC model."""
         actor = model.policy.actor
         linears = [m for m in actor.latent_pi if hasattr(m, "weight")]
-        t = lambda p: p.detach().cpu().numpy().astype(np.float32)  # noqa: E731
+        t = lambda p: p.detach().cpu().numpy().astype(np.float32)
         layers = [(t(m.weight), t(m.bias)) for m in linears]
         return cls(layers, (t(actor.mu.weight), t(actor.mu.bias)),
                    (t(actor.log_std.weight), t(actor.log_std.bias)), meta)
