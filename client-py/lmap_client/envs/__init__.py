@@ -25,18 +25,20 @@ def locomotion_id(base: str, noise: str) -> str:
 
 
 def register_all() -> None:
+    # String entry points keep the specs serialisable (Minari stores them as JSON).
     for base, levels in NOISE_BOUNDS.items():
         for noise in levels:
             env_id = locomotion_id(base, noise)
             if env_id not in gym.registry:
                 # The base v5 env already carries its 1000-step TimeLimit.
-                gym.register(env_id, entry_point=NoisyLocomotion, kwargs={"base": base, "noise": noise})
+                gym.register(env_id, entry_point="lmap_client.envs.mujoco_noise:NoisyLocomotion",
+                             kwargs={"base": base, "noise": noise})
     if HIV_ID not in gym.registry:
         # The env never terminates by itself; step 50 is a TimeLimit truncation (see envs/hiv.py).
-        gym.register(HIV_ID, entry_point=HIVTreatment, max_episode_steps=50)
+        gym.register(HIV_ID, entry_point="lmap_client.envs.hiv:HIVTreatment", max_episode_steps=50)
     if CURRENCY_ID not in gym.registry:
         # Terminates by itself at t == horizon (20), a true terminal since t is observed (envs/currency.py).
-        gym.register(CURRENCY_ID, entry_point=CurrencyExchange)
+        gym.register(CURRENCY_ID, entry_point="lmap_client.envs.currency:CurrencyExchange")
 
 
 register_all()

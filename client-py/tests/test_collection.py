@@ -1,0 +1,116 @@
+"""Run-directory tools: pick-medium, build (medium / medium-expert / medium-replay), random and replay."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import make_run
+
+from lmap_client import collect
+from lmap_client.collection import build, pick_medium, replay, rollout
+from lmap_client.datasets import check_file, validate_dataset
+
+ENV = "lmap/HopperModNoise-v0"
+# Hopper expert reference 3234.3: medium range [970.29, 1455.435].
+ROWS = [(10_000, 200.0, True), (20_000, 1000.0, False), (30_000, 1100.0, True), (40_000, 1500.0, True),
+        (50_000, 1200.0, True), (60_000, 900.0, True)]
+
+
+@pytest.fixture
+def run(tmp_path):
+    return make_run(tmp_path / "run", ENV, ROWS, obs_dim=11, act_dim=3)
+
+
+def test_pick_medium(run, capsys):
+    pick = pick_medium(run)
+    # 20k is in range but has no actor file; 30k is the first usable one; 40k is the best ("expert").
+    assert pick["medium"]["step"] == 30_000 and pick["medium"]["sto_mean"] == 1100.0
+    assert pick["expert"]["step"] == 40_000
+    assert pick["range"] == pytest.approx([0.3 * 3234.3, 0.45 * 3234.3])
+    assert pick["medium"]["normalized"] == pytest.approx(100 * (1100 + 20.272305) / (3234.3 + 20.272305))
+    assert collect.main(["pick-medium", "--run-dir", str(run)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["medium"]["step"] == 30_000 and out["expert"]["actor"].endswith("step_00040000.npz")
+
+
+def test_pick_medium_none_in_range(tmp_path):
+    run = make_run(tmp_path / "r", ENV, [(10_000, 100.0, True), (20_000, 2000.0, True)], 11, 3)
+    pick = pick_medium(run)
+    assert pick["medium"] is None and pick["expert"]["step"] == 20_000
+    with pytest.raises(ValueError, match="no checkpoint"):
+        build(run, "medium", 100)
+
+
+def test_build_medium_and_medium_expert(run, tmp_path):
+    from lmap_client.policy import ActorPolicy
+
+    medium = build(run, "medium", 1500, seed=2)
+    direct = rollout(ENV, 1500, 2, ActorPolicy.load(run / "actors" / "step_00030000.npz"))
+    np.testing.assert_array_equal(medium.arrays["actions"], direct.arrays["actions"])
+    assert medium.metadata["medium_step"] == 30_000 and medium.metadata["sac_steps"] == 30_000
+
+    out = tmp_path / "me.hdf5"
+    assert collect.main(["build", "--run-dir", str(run), "--kind", "medium-expert", "--steps", "1500", "--seed", "2",
+                         "--out", str(out)]) == 0
+    me = check_file(out)
+    assert len(me) == 3000
+    np.testing.assert_array_equal(me.arrays["observations"][:1500], medium.arrays["observations"])
+    expert = rollout(ENV, 1500, 2 + 10_000, ActorPolicy.load(run / "actors" / "step_00040000.npz"))
+    np.testing.assert_array_equal(me.arrays["actions"][1500:], expert.arrays["actions"])
+    assert me.metadata["medium_step"] == 30_000 and me.metadata["expert_step"] == 40_000
+    assert me.metadata["source"] == "concat" and me.metadata["medium_rows"] == 1500
+    assert me.arrays["timeouts"][1499] and me.arrays["timeouts"][-1]  # both parts end in a cut episode
+    np.testing.assert_array_equal(me.metadata["cut_rows"], [1499, 2999])
+    np.testing.assert_array_equal(me.metadata["expert_policy/mu.weight"], expert.metadata["policy/mu.weight"])
+
+
+def test_random_currency_cli(tmp_path):
+    out = tmp_path / "cur.hdf5"
+    assert collect.main(["random", "--env", "lmap/CurrencyExchange-v0", "--steps", "2000", "--seed", "1",
+                         "--out", str(out)]) == 0
+    ds = check_file(out)
+    a = ds.arrays
+    assert ds.metadata["source"] == "random" and ds.metadata["max_episode_steps"] == 20
+    assert not a["timeouts"][:-1].any()  # currency episodes end by a true terminal (t == 20 or money gone)
+    term_t = a["next_observations"][a["terminals"], 0]
+    term_m = a["next_observations"][a["terminals"], 1]
+    assert np.all((term_t == 20) | (term_m < 0.1))
+    # Uniform density on [-1, 1]: log-prob -log 2 for every action.
+    np.testing.assert_allclose(a["infos/action_log_probs"], -np.log(2.0), rtol=1e-6)
+    assert 90 < ds.metadata["behaviour_return_mean"] < 125  # random-policy mean is about 106 at H = 20
+
+
+def test_hiv_rollout_records_time_limit_as_timeout(tmp_path):
+    ds = rollout("lmap/HIVTreatment-v0", 120, seed=0)
+    np.testing.assert_array_equal(np.flatnonzero(ds.arrays["timeouts"]), [49, 99, 119])
+    assert not ds.arrays["terminals"].any()
+    assert ds.metadata["last_episode_cut"] and validate_dataset(ds)[0] == []
+
+
+def test_replay_buffer_medium_replay(tmp_path):
+    pytest.importorskip("torch")
+    sb3 = pytest.importorskip("stable_baselines3")
+    import gymnasium as gym
+
+    run = make_run(tmp_path / "run", "lmap/HopperNoNoise-v0", [(600, 1000.0, True)], 11, 3)
+    env = gym.make("lmap/HopperNoNoise-v0", max_episode_steps=15)  # short limit: both terminals and timeouts
+    model = sb3.SAC("MlpPolicy", env, learning_starts=10_000, seed=0, device="cpu")
+    model.learn(700)
+    model.save_replay_buffer(run / "replay_buffer.pkl")
+    buf = model.replay_buffer
+
+    ds = replay(run, 600)
+    n = 600
+    dones, truncated = buf.dones[:n, 0] > 0, buf.timeouts[:n, 0] > 0
+    np.testing.assert_array_equal(ds.arrays["terminals"], dones & ~truncated)
+    assert ds.arrays["terminals"].any() and ds.arrays["timeouts"][:-1].any()
+    np.testing.assert_array_equal(ds.arrays["observations"], buf.observations[:n, 0].astype(np.float32))
+    np.testing.assert_array_equal(ds.arrays["next_observations"], buf.next_observations[:n, 0].astype(np.float32))
+    assert validate_dataset(ds)[0] == []
+    assert ds.metadata["source"] == "replay" and ds.metadata["sac_steps"] == 600
+
+    out = tmp_path / "mr.hdf5"
+    assert collect.main(["build", "--run-dir", str(run), "--kind", "medium-replay", "--out", str(out)]) == 0
+    assert len(check_file(out)) == 600
+    with pytest.raises(ValueError, match="until_step"):
+        replay(run, 10_000)
