@@ -138,3 +138,20 @@ def test_currency_l_map_horizon_variant():
         if env.step(np.array([-1.0], np.float32))[2]:
             break
     assert steps == 50
+
+
+def test_hiv_excess_work_warning_is_suppressed_and_result_kept():
+    """A stiff step where odeint(mxstep=1000) gives up: same (inaccurate) result as the raw call, no warning."""
+    import warnings
+
+    from scipy.integrate import ODEintWarning
+
+    from lmap_client.envs import hiv
+
+    s = np.array([1e6, 1e3, 1e5, 1e3, 1e12, 1e6])
+    with pytest.warns(ODEintWarning):
+        raw = odeint(hiv_rhs, s, [0.0, 20.0], args=(0.0, 0.0), mxstep=1000)[-1]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ours = hiv.integrate(s, 0.0, 0.0)
+    np.testing.assert_allclose(ours, raw, rtol=1e-6)
