@@ -1,0 +1,266 @@
+//! Planner options. Every field has the paper's default (ALGORITHM §4); the serialized form uses
+//! the field names below (snake_case), and unknown fields are rejected.
+
+use serde::{Deserialize, Serialize};
+
+use super::error::PlannerError;
+use super::model::ModelSpec;
+
+/// The official code's hard-coded UCT constant.
+pub const OFFICIAL_EXPLORATION: f32 = std::f32::consts::SQRT_2;
+/// The official code's hard-coded tree discount.
+pub const OFFICIAL_TREE_DISCOUNT: f32 = 0.99;
+
+/// What the planner does per decision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PlannerMode {
+    /// L-MAP: pre-construction + MCTS (the paper's planner).
+    #[default]
+    Mcts,
+    /// "No search" ablation: decode the prior's most likely code argmax p(z|s0) and return its
+    /// first action (one prior call, one one-token decode).
+    PriorArgmax,
+}
+
+/// Which behaviour to reproduce where the paper and the official code differ (ALGORITHM §4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Compat {
+    /// lmap's fixes: γ^L on every outcome return, widening on |C(s,z)| with the token-1 state,
+    /// online expansion samples B codes and keeps them all, one visit per backup.
+    #[default]
+    Lmap,
+    /// The official code as written (REF §4, §6): γ^{2L} on cached outcome returns, the widening
+    /// test counts the chance node's siblings and adds the token-0 state, online expansion samples
+    /// max(1, ⌊B·μ⌋) codes and keeps them all, visit counts grow by (kept codes)·(N+1) per
+    /// backup and by N+1 at creation, N(s) is shared by equal states, a final one-token decode.
+    /// c and γ must stay at √2 and 0.99.
+    Official,
+}
+
+/// The tree policy at decision nodes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Selection {
+    /// `Q + c·sqrt(ln N(s) / N(s,z))` (the paper's choice).
+    #[default]
+    Uct,
+    /// `Q + c·p(z|s)·sqrt(ln N(s) / N(s,z))` (the paper's ablation; the official
+    /// `Node.p_best_child`).
+    Puct,
+}
+
+/// All planner options. Defaults are the paper's locomotion settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlannerConfig {
+    /// Search or the no-search ablation.
+    pub mode: PlannerMode,
+    /// lmap's fixes or the official code's behaviour.
+    pub compat: Compat,
+    /// UCT or pUCT.
+    pub selection: Selection,
+    /// M: distinct codes sampled at the root (without replacement).
+    pub root_candidates: u32,
+    /// λ: fraction of the root candidates kept (top ⌊λ·M⌋ by q, at least 1).
+    pub root_keep_ratio: f32,
+    /// N: outcome codes sampled per code (with replacement).
+    pub outcome_samples: u32,
+    /// B: codes sampled per deeper state (pre-construction and online expansion).
+    pub codes_per_state: u32,
+    /// μ: fraction of the B codes kept at deeper pre-construction levels.
+    pub keep_ratio: f32,
+    /// D: depth in macros; pre-construction builds D levels, selection stops at depth D−1.
+    pub depth: u32,
+    /// Progressive widening on/off (off: chance nodes only pick among known outcomes).
+    pub widening: bool,
+    /// α: widening exponent, in [0, 1].
+    pub widening_alpha: f32,
+    /// ε: widening scale, > 0.
+    pub widening_epsilon: f32,
+    /// Parallel expansion on/off. Off: an uncached leaf is expanded with one code (its N
+    /// outcomes) instead of B.
+    pub parallel_expansion: bool,
+    /// c: exploration constant of UCT / pUCT.
+    pub exploration: f32,
+    /// γ: tree discount; outcome returns are discounted by γ^L, the j-th ancestor's backup by
+    /// γ^{L·j}.
+    pub tree_discount: f32,
+    /// Iteration cap per decision (the first iteration expands the root).
+    pub iterations: u32,
+    /// Leaves selected per round (with virtual loss) and expanded in one batch. 1 = sequential
+    /// MCTS.
+    pub leaf_batch: u32,
+    /// Virtual visits added per pending selection (in visit units), each valued at the lowest q
+    /// seen in the tree.
+    pub virtual_loss: f32,
+    /// Maximum nodes (decision + chance) of one tree; the search stops before exceeding it.
+    pub max_nodes: u32,
+    /// Keep the tree between decisions of an episode and re-root when the observation matches a
+    /// predicted next state.
+    pub warm_trees: bool,
+    /// Re-rooting tolerance: RMS distance sqrt(mean_i (s_i − ŝ_i)²) in normalized state units.
+    pub reroot_tolerance: f32,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        PlannerConfig {
+            mode: PlannerMode::Mcts,
+            compat: Compat::Lmap,
+            selection: Selection::Uct,
+            root_candidates: 16,
+            root_keep_ratio: 0.5,
+            outcome_samples: 4,
+            codes_per_state: 4,
+            keep_ratio: 0.5,
+            depth: 3,
+            widening: true,
+            widening_alpha: 0.1,
+            widening_epsilon: 1.0,
+            parallel_expansion: true,
+            exploration: OFFICIAL_EXPLORATION,
+            tree_discount: OFFICIAL_TREE_DISCOUNT,
+            iterations: 100,
+            leaf_batch: 1,
+            virtual_loss: 1.0,
+            max_nodes: 200_000,
+            warm_trees: true,
+            reroot_tolerance: 0.05,
+        }
+    }
+}
+
+fn bad(field: &'static str, reason: impl Into<String>) -> PlannerError {
+    PlannerError::Config {
+        field,
+        reason: reason.into(),
+    }
+}
+
+/// ⌊n·ratio⌋ clamped to [1, n] (the official `max(1, int(n·ratio))`).
+pub(crate) fn keep_count(n: u32, ratio: f32) -> u32 {
+    (((n as f64) * (ratio as f64)).floor() as u32).clamp(1, n.max(1))
+}
+
+impl PlannerConfig {
+    /// Checks every field's range, and the sizes against the model. The error names the field.
+    pub fn validate(&self, spec: &ModelSpec) -> Result<(), PlannerError> {
+        spec.validate()?;
+        let k = spec.codebook_size as u64;
+        let pos_int = |field, v: u32| {
+            if v == 0 {
+                Err(bad(field, "must be at least 1"))
+            } else {
+                Ok(())
+            }
+        };
+        pos_int("root_candidates", self.root_candidates)?;
+        pos_int("outcome_samples", self.outcome_samples)?;
+        pos_int("codes_per_state", self.codes_per_state)?;
+        pos_int("depth", self.depth)?;
+        pos_int("iterations", self.iterations)?;
+        pos_int("leaf_batch", self.leaf_batch)?;
+        if self.root_candidates as u64 > k {
+            return Err(bad(
+                "root_candidates",
+                format!("{} exceeds the codebook size {k}", self.root_candidates),
+            ));
+        }
+        if self.codes_per_state as u64 > k {
+            return Err(bad(
+                "codes_per_state",
+                format!("{} exceeds the codebook size {k}", self.codes_per_state),
+            ));
+        }
+        if self.outcome_samples > 1024 {
+            return Err(bad("outcome_samples", "must be at most 1024"));
+        }
+        if self.depth > 16 {
+            return Err(bad("depth", "must be at most 16"));
+        }
+        if self.leaf_batch > 4096 {
+            return Err(bad("leaf_batch", "must be at most 4096"));
+        }
+        let ratio = |field, v: f32| {
+            if v.is_finite() && v > 0.0 && v <= 1.0 {
+                Ok(())
+            } else {
+                Err(bad(field, format!("{v} is not in (0, 1]")))
+            }
+        };
+        ratio("root_keep_ratio", self.root_keep_ratio)?;
+        ratio("keep_ratio", self.keep_ratio)?;
+        ratio("tree_discount", self.tree_discount)?;
+        if !(self.widening_alpha.is_finite() && (0.0..=1.0).contains(&self.widening_alpha)) {
+            return Err(bad("widening_alpha", "must be in [0, 1]"));
+        }
+        if !(self.widening_epsilon.is_finite() && self.widening_epsilon > 0.0) {
+            return Err(bad("widening_epsilon", "must be finite and > 0"));
+        }
+        if !(self.exploration.is_finite() && self.exploration >= 0.0) {
+            return Err(bad("exploration", "must be finite and >= 0"));
+        }
+        if !(self.virtual_loss.is_finite() && self.virtual_loss >= 0.0) {
+            return Err(bad("virtual_loss", "must be finite and >= 0"));
+        }
+        if !(self.reroot_tolerance.is_finite() && self.reroot_tolerance >= 0.0) {
+            return Err(bad("reroot_tolerance", "must be finite and >= 0"));
+        }
+        let min_nodes = 1 + self.root_candidates.max(self.codes_per_state) + self.depth + 1;
+        if self.max_nodes < min_nodes {
+            return Err(bad(
+                "max_nodes",
+                format!(
+                    "{} cannot hold one root expansion and one path (need {min_nodes})",
+                    self.max_nodes
+                ),
+            ));
+        }
+        if self.compat == Compat::Official {
+            if self.exploration != OFFICIAL_EXPLORATION {
+                return Err(bad(
+                    "exploration",
+                    "compat = official fixes the exploration constant at sqrt(2)",
+                ));
+            }
+            if self.tree_discount != OFFICIAL_TREE_DISCOUNT {
+                return Err(bad(
+                    "tree_discount",
+                    "compat = official fixes the tree discount at 0.99",
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Codes kept at the root after pre-construction: max(1, ⌊λ·M⌋).
+    pub fn root_keep(&self) -> u32 {
+        keep_count(self.root_candidates, self.root_keep_ratio)
+    }
+
+    /// Codes kept at deeper pre-construction levels: max(1, ⌊μ·B⌋).
+    pub fn deep_keep(&self) -> u32 {
+        keep_count(self.codes_per_state, self.keep_ratio)
+    }
+
+    /// Codes sampled (and all kept) by an online expansion of an uncached leaf.
+    pub fn online_codes(&self) -> u32 {
+        if !self.parallel_expansion {
+            1
+        } else if self.compat == Compat::Official {
+            self.deep_keep()
+        } else {
+            self.codes_per_state
+        }
+    }
+
+    /// Most chance children one expansion can create.
+    pub(crate) fn max_children(&self) -> u32 {
+        self.root_keep()
+            .max(self.deep_keep())
+            .max(self.online_codes())
+            .max(self.codes_per_state)
+    }
+}
