@@ -1,1 +1,42 @@
-//! lmap-models
+//! lmap-models: D4RL datasets and L-MAP tokens, the VQ-VAE and prior (tch), their training,
+//! checkpoints, and the batched inference API that the planner's executor calls.
+//!
+//! Every tensor crosses this crate's boundary as a flat row-major `Vec<f32>` with its shape
+//! documented; tch types stay inside.
+
+pub mod checkpoint;
+pub mod config;
+pub mod dataset;
+pub mod inference;
+pub mod prior;
+pub mod synthetic;
+pub mod train;
+pub mod transformer;
+pub mod vqvae;
+
+pub use checkpoint::{Checkpoint, Manifest};
+pub use config::{EnvConfig, ModelConfig, TokenShape};
+pub use dataset::{Normalizer, RawDataset, TokenDataset};
+pub use inference::{Decoded, InferenceModel};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error("invalid dataset: {0}")]
+    Dataset(String),
+    #[error("invalid checkpoint: {0}")]
+    Checkpoint(String),
+    #[error("invalid input: {0}")]
+    Input(String),
+    #[error("i/o: {0}")]
+    Io(String),
+    #[error("torch: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
+/// Intra-op threads of libtorch. One is the default everywhere: two spinning OpenMP threads on two
+/// shared cores are 100× slower than one (reference/toolchain.md §2).
+pub fn set_threads(n: usize) {
+    tch::set_num_threads(n.max(1) as i32);
+}
