@@ -1190,7 +1190,13 @@ impl EpisodeSearch {
                             "unexpected response during selection",
                         ));
                     }
-                    while round.jobs.len() < p && !self.should_stop(round.jobs.len())? {
+                    // Collisions end the round after `p` of them: the virtual loss steers later
+                    // selections elsewhere, but a narrow tree can keep hitting the same leaf.
+                    let mut collisions = 0;
+                    while round.jobs.len() < p
+                        && collisions < p
+                        && !self.should_stop(round.jobs.len())?
+                    {
                         let mut path = Vec::new();
                         let root = self.tree()?.root;
                         let end = self.descend(root, &mut path)?;
@@ -1206,7 +1212,7 @@ impl EpisodeSearch {
                             }
                             Resolved::Collision => {
                                 self.ctx()?.stats.collisions += 1;
-                                break;
+                                collisions += 1;
                             }
                         }
                     }
