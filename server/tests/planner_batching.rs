@@ -159,10 +159,7 @@ fn together(seeds: &[u64], leaf_batch: u32) -> Vec<(Vec<Decision>, TreeSnapshot)
             }
         }
     }
-    assert!(
-        merged_rows.iter().any(|&r| r == 64),
-        "some forward passes are full"
-    );
+    assert!(merged_rows.contains(&64), "some forward passes are full");
     (0..n)
         .map(|i| (decisions[i].clone(), searches[i].snapshot().unwrap()))
         .collect()

@@ -126,7 +126,7 @@ impl ModelRequest {
     /// Checks that every field has n rows of the right width.
     pub fn validate(&self, spec: &ModelSpec) -> Result<usize, PlannerError> {
         let states = self.states();
-        if states.len() % spec.obs_dim != 0 {
+        if (states.len() / spec.obs_dim) * spec.obs_dim != states.len() {
             return Err(PlannerError::Response(format!(
                 "request.states has {} values, not a multiple of obs_dim {}",
                 states.len(),

@@ -550,6 +550,12 @@ impl EpisodeSearch {
         self.tree.as_ref().map_or(0, |t| t.nodes())
     }
 
+    /// Statistics so far of the decision in progress (re-rooting is decided in
+    /// `begin_decision`, so `rerooted` and the reuse counts are final from then on).
+    pub fn decision_stats(&self) -> Option<&SearchStats> {
+        self.ctx.as_ref().map(|c| &c.stats)
+    }
+
     /// A copy of the current tree (None before the first decision or in no-search mode).
     pub fn snapshot(&self) -> Option<TreeSnapshot> {
         self.tree
