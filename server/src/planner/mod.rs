@@ -32,6 +32,9 @@
 //! struct-of-arrays over entries (`[n_entries]`, `[n_entries, L·A]`) and outcomes
 //! (`[n_entries, N]`).
 
+// Shapes are written `[n, obs_dim]` in field docs; they are not intra-doc links.
+#![allow(rustdoc::broken_intra_doc_links)]
+
 mod clock;
 mod config;
 mod error;

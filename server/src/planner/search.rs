@@ -1726,3 +1726,9 @@ pub fn decide<E: Evaluator + ?Sized>(
     search.begin_decision(obs, deadline, iteration_cap, executed_actions)?;
     plan(evaluator, search)
 }
+
+// Sessions move searches between worker threads.
+const _: fn() = || {
+    fn is_send<T: Send>() {}
+    is_send::<EpisodeSearch>();
+};
