@@ -1,0 +1,780 @@
+"""Clients of the lmap planning service (``proto/lmap/v1/planner.proto``): sync and asyncio.
+
+Sync::
+
+    from lmap_client.client import PlannerClient
+    with PlannerClient("localhost:50051") as client:          # or "a:50051,b:50051", token=..., root_cert=...
+        info = client.get_model_info()
+        with client.episode(seed=7, budget_ms=50, root_candidates=32) as ep:
+            obs, _ = env.reset(seed=7)
+            while True:
+                action = ep.act(obs)                          # np.float32 [act_dim]
+                ep.last.macro, ep.last.stats.iterations       # the full last response
+                obs, r, term, trunc, _ = env.step(action)
+                if term or trunc:
+                    break
+
+Async: ``AsyncPlannerClient`` has the same methods as coroutines and ``async with client.episode(...) as ep:
+action = await ep.act(obs)``. Streams: ``client.stream()`` opens one ``ActStream`` (bound to one replica) whose
+``start``/``act``/``end``/``episode`` mirror the unary calls.
+
+Routing: with several addresses, episode ids are made client-side (uuid4 hex) and each episode goes to the
+replica ``HashRing.node_for(episode_id)`` (``lmap_client.routing``); every call of that episode goes there.
+
+Retries (``RetryPolicy``; only statuses in ``retry.codes``, UNAVAILABLE by default, with exponential backoff):
+- GetModelInfo: read-only, retried.
+- StartEpisode with a client-chosen id: retried. If a retry meets ALREADY_EXISTS, an earlier attempt did open
+  the episode but its answer was lost; since no Act has run, the client ends that episode and starts it again
+  (same id, seed and settings, so the same tree). With a server-chosen id it is never retried (a lost answer
+  would leak a session on the server until its idle TTL).
+- EndEpisode: retried; NOT_FOUND on a retry counts as success (an earlier attempt ended it).
+- Act and ActStream: never retried. An Act that failed in transit may have run: it advanced the episode's
+  decision counter, RNG and warm tree, so resending it would plan a different decision than the caller asked
+  for. The caller decides (usually: end the episode and count it as failed).
+
+Errors are the typed exceptions of ``lmap_client.errors`` (re-exported here).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import queue
+import random
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Self
+
+import grpc
+import numpy as np
+
+from .errors import (  # noqa: F401  (re-exported)
+    Aborted,
+    Cancelled,
+    DeadlineExceeded,
+    EpisodeBusy,
+    EpisodeExists,
+    EpisodeNotFound,
+    FailedPrecondition,
+    InvalidArgument,
+    LmapError,
+    OutOfRange,
+    PermissionDenied,
+    ResourceExhausted,
+    ServerError,
+    Unauthenticated,
+    Unavailable,
+    Unimplemented,
+    from_rpc_error,
+    make_error,
+)
+from .routing import DEFAULT_VNODES, HashRing, episode_id_for, new_episode_id
+from .stubs import pb, pb_grpc
+
+SETTINGS_FIELDS: dict[str, Any] = {f.name: f for f in pb.PlannerSettings.DESCRIPTOR.fields}
+_RETRY = object()
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    """Retries of the idempotent calls: up to max_attempts in all, backoff initial * multiplier^k (+-50% jitter)."""
+
+    max_attempts: int = 4
+    initial_backoff_s: float = 0.05
+    max_backoff_s: float = 1.0
+    multiplier: float = 2.0
+    codes: frozenset[grpc.StatusCode] = frozenset({grpc.StatusCode.UNAVAILABLE})
+
+    def backoff(self, attempt: int) -> float:
+        base = min(self.max_backoff_s, self.initial_backoff_s * self.multiplier ** (attempt - 1))
+        return base * random.uniform(0.5, 1.5)
+
+
+NO_RETRY = RetryPolicy(max_attempts=1)
+
+
+@dataclass
+class ActResult:
+    """One decision: the first action, the whole macro, the search stats and the timings."""
+
+    action: np.ndarray  # float32 [act_dim], raw units
+    macro: np.ndarray  # float32 [macro_len, act_dim]
+    code: int
+    expected_return: float
+    stats: Any  # pb.SearchStats
+    queue_seconds: float
+    search_seconds: float
+    decision: int
+    latency_s: float  # client-measured wall time of the call
+    episode_id: str = ""
+    replica: str = ""
+    response: Any = field(default=None, repr=False)  # the raw pb.ActResponse
+
+    @classmethod
+    def from_pb(cls, resp, latency_s: float, episode_id: str = "", replica: str = "") -> ActResult:
+        action = np.asarray(resp.action, dtype=np.float32)
+        macro = np.asarray(resp.macro_actions, dtype=np.float32)
+        act_dim = action.size
+        macro = macro.reshape(-1, act_dim) if act_dim and macro.size % act_dim == 0 else macro.reshape(1, -1)
+        return cls(action, macro, int(resp.code), float(resp.expected_return), resp.stats, float(resp.queue_seconds),
+                   float(resp.search_seconds), int(resp.decision), latency_s, episode_id, replica, resp)
+
+    def stats_dict(self) -> dict[str, Any]:
+        return message_dict(self.stats)
+
+
+def message_dict(msg) -> dict[str, Any]:
+    """A flat dict of a message's fields (nested messages as dicts; unset optional fields left out)."""
+    out: dict[str, Any] = {}
+    for f in msg.DESCRIPTOR.fields:
+        if f.has_presence and f.message_type is None and not msg.HasField(f.name):
+            continue
+        value = getattr(msg, f.name)
+        if f.message_type is not None:
+            value = message_dict(value)
+        elif f.label == f.LABEL_REPEATED:
+            value = list(value)
+        out[f.name] = value
+    return out
+
+
+def settings_message(overrides: dict[str, Any] | None):
+    """pb.PlannerSettings from keyword overrides; ValueError on an unknown name (before any RPC)."""
+    msg = pb.PlannerSettings()
+    for key, value in (overrides or {}).items():
+        if key not in SETTINGS_FIELDS:
+            raise ValueError(f"unknown planner override {key!r}; known: {', '.join(SETTINGS_FIELDS)}")
+        if value is not None:
+            setattr(msg, key, value)
+    return msg
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """'root_candidates=64' -> ('root_candidates', 64), typed by the PlannerSettings field."""
+    key, sep, raw = text.partition("=")
+    key = key.strip().replace("-", "_")
+    if not sep or key not in SETTINGS_FIELDS:
+        raise ValueError(f"override {text!r}: expected NAME=VALUE with NAME one of {', '.join(SETTINGS_FIELDS)}")
+    f = SETTINGS_FIELDS[key]
+    raw = raw.strip()
+    if f.type == f.TYPE_BOOL:
+        if raw.lower() not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
+            raise ValueError(f"override {key}: {raw!r} is not a boolean")
+        return key, raw.lower() in ("1", "true", "yes", "on")
+    if f.type in (f.TYPE_FLOAT, f.TYPE_DOUBLE):
+        return key, float(raw)
+    if f.type == f.TYPE_STRING:
+        return key, raw
+    return key, int(raw)
+
+
+def _observation(obs) -> list[float]:
+    return np.asarray(obs, dtype=np.float32).ravel().tolist()
+
+
+def split_servers(servers: str | Sequence[str]) -> list[str]:
+    if isinstance(servers, str):
+        servers = servers.split(",")
+    out = [s.strip() for s in servers if s and s.strip()]
+    if not out:
+        raise ValueError("no server address given")
+    return list(dict.fromkeys(out))
+
+
+def _target(address: str) -> tuple[str, bool | None]:
+    """'https://h:p' -> ('h:p', True); 'http://h:p' or 'grpc://h:p' -> ('h:p', False); else (address, None)."""
+    for prefix, tls in (("https://", True), ("grpcs://", True), ("http://", False), ("grpc://", False)):
+        if address.startswith(prefix):
+            return address[len(prefix):].rstrip("/"), tls
+    return address, None
+
+
+class _Base:
+    """What the sync and async clients share: addresses, ring, credentials, metadata and request building."""
+
+    def __init__(self, servers: str | Sequence[str], *, token: str | None = None, root_cert: str | Path | None = None,
+                 tls: bool | None = None, retry: RetryPolicy | None = None, timeout_s: float = 30.0,
+                 act_timeout_slack_s: float = 10.0, client_episode_ids: bool = True, vnodes: int = DEFAULT_VNODES,
+                 metadata: Iterable[tuple[str, str]] = (), channel_options: Sequence[tuple[str, Any]] = ()):
+        self.replicas = split_servers(servers)
+        self.ring = HashRing(self.replicas, vnodes)
+        self.retry = retry if retry is not None else RetryPolicy()
+        self.timeout_s = timeout_s
+        self.act_timeout_slack_s = act_timeout_slack_s
+        if not client_episode_ids and len(self.replicas) > 1:
+            raise ValueError("routing over several servers needs client-side episode ids")
+        self.client_episode_ids = client_episode_ids
+        self.metadata: tuple[tuple[str, str], ...] = tuple(metadata)
+        if token:
+            self.metadata += (("authorization", f"Bearer {token}"),)
+        self._root_cert = Path(root_cert).read_bytes() if root_cert else None
+        self._tls = tls
+        self._options = list(channel_options)
+        self._channels: dict[str, Any] = {}
+        self._stubs: dict[str, Any] = {}
+
+    def _credentials(self, address: str):
+        target, scheme_tls = _target(address)
+        tls = self._tls if self._tls is not None else (scheme_tls or self._root_cert is not None)
+        creds = grpc.ssl_channel_credentials(root_certificates=self._root_cert) if tls else None
+        return target, creds
+
+    def replica_for(self, episode_id: str) -> str:
+        return self.ring.node_for(episode_id)
+
+    def _start_request(self, episode_id: str | None, seed: int | None, budget_ms: int | None,
+                       overrides: dict[str, Any]):
+        if episode_id is None:
+            episode_id = new_episode_id() if self.client_episode_ids else ""
+        if not episode_id and len(self.replicas) > 1:
+            raise ValueError("routing over several servers needs a client-chosen episode id")
+        req = pb.StartEpisodeRequest(episode_id=episode_id, overrides=settings_message(overrides))
+        if seed is not None:
+            req.seed = int(seed)
+        if budget_ms is not None:
+            req.default_budget_ms = int(budget_ms)
+        replica = self.replica_for(episode_id) if episode_id else self.replicas[0]
+        return req, replica
+
+    @staticmethod
+    def _act_request(episode_id: str, obs, budget_ms, max_iterations, execute_actions):
+        req = pb.ActRequest(episode_id=episode_id, observation=_observation(obs))
+        if budget_ms is not None:
+            req.budget_ms = int(budget_ms)
+        if max_iterations is not None:
+            req.max_iterations = int(max_iterations)
+        if execute_actions is not None:
+            req.execute_actions = int(execute_actions)
+        return req
+
+    def _act_timeout(self, budget_ms: int | None, timeout: float | None) -> float:
+        if timeout is not None:
+            return timeout
+        if budget_ms:
+            return budget_ms / 1000.0 + self.act_timeout_slack_s
+        return self.timeout_s
+
+    @staticmethod
+    def _started_exists(err: LmapError, attempt: int) -> bool:
+        return isinstance(err, EpisodeExists) and attempt > 1
+
+    @staticmethod
+    def _ended_already(err: LmapError, attempt: int) -> bool:
+        return isinstance(err, EpisodeNotFound) and attempt > 1 and err.reason in ("ended", "unknown", "")
+
+
+# ----------------------------------------------------------------------------------------------------------- sync
+
+
+class PlannerClient(_Base):
+    """Sync client over one or several replicas (``"host:port"``, ``"a:1,b:2"`` or a list). See the module doc.
+
+    token: bearer token sent as ``authorization: Bearer <token>``; root_cert: PEM file of the CA to trust (turns
+    TLS on); tls: force TLS on/off (``https://`` addresses turn it on); retry: ``RetryPolicy`` of the idempotent
+    calls (``NO_RETRY`` to disable); timeout_s: deadline of the non-Act calls; Acts get their budget plus
+    act_timeout_slack_s.
+    """
+
+    def _stub(self, replica: str):
+        stub = self._stubs.get(replica)
+        if stub is None:
+            target, creds = self._credentials(replica)
+            ch = (grpc.secure_channel(target, creds, options=self._options) if creds
+                  else grpc.insecure_channel(target, options=self._options))
+            self._channels[replica] = ch
+            stub = self._stubs[replica] = pb_grpc.PlannerStub(ch)
+        return stub
+
+    def _call(self, replica: str, method: str, request, *, timeout: float | None, retry: bool,
+              recover: Callable[[LmapError, int], Any] | None = None):
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                return getattr(self._stub(replica), method)(request, timeout=timeout, metadata=self.metadata)
+            except grpc.RpcError as e:
+                err = from_rpc_error(e, replica, method)
+            if retry and attempt < self.retry.max_attempts:
+                if err.code in self.retry.codes:
+                    time.sleep(self.retry.backoff(attempt))
+                    continue
+                if recover is not None:
+                    out = recover(err, attempt)
+                    if out is _RETRY:
+                        continue
+                    if out is not None:
+                        return out
+            raise err
+
+    def get_model_info(self, replica: str | None = None, timeout: float | None = None):
+        """pb.ModelInfo of one replica (the first by default). Retried."""
+        return self._call(replica or self.replicas[0], "GetModelInfo", pb.GetModelInfoRequest(),
+                          timeout=timeout or self.timeout_s, retry=True)
+
+    def get_model_infos(self) -> dict[str, Any]:
+        """pb.ModelInfo of every replica, by address."""
+        return {r: self.get_model_info(r) for r in self.replicas}
+
+    def start_episode(self, episode_id: str | None = None, seed: int | None = None, budget_ms: int | None = None,
+                      timeout: float | None = None, **overrides):
+        """(pb.StartEpisodeResponse, replica). episode_id None: a client-side uuid (or the server's, see
+        client_episode_ids); "" asks the server to pick (one replica only). budget_ms: the episode's default."""
+        req, replica = self._start_request(episode_id, seed, budget_ms, overrides)
+
+        def recover(err, attempt):
+            if self._started_exists(err, attempt):
+                self.end_episode(req.episode_id, replica=replica)
+                return _RETRY
+            return None
+
+        resp = self._call(replica, "StartEpisode", req, timeout=timeout or self.timeout_s,
+                          retry=bool(req.episode_id), recover=recover)
+        return resp, replica
+
+    def act(self, episode_id: str, obs, budget_ms: int | None = None, max_iterations: int | None = None,
+            execute_actions: int | None = None, timeout: float | None = None, replica: str | None = None) -> ActResult:
+        """One decision for an open episode. Never retried."""
+        replica = replica or self.replica_for(episode_id)
+        req = self._act_request(episode_id, obs, budget_ms, max_iterations, execute_actions)
+        t0 = time.perf_counter()
+        resp = self._call(replica, "Act", req, timeout=self._act_timeout(budget_ms, timeout), retry=False)
+        return ActResult.from_pb(resp, time.perf_counter() - t0, episode_id, replica)
+
+    def end_episode(self, episode_id: str, replica: str | None = None, timeout: float | None = None) -> int:
+        """Close an episode; the number of decisions it made (0 if a retry found it already ended). Retried."""
+        replica = replica or self.replica_for(episode_id)
+        resp = self._call(replica, "EndEpisode", pb.EndEpisodeRequest(episode_id=episode_id),
+                          timeout=timeout or self.timeout_s, retry=True,
+                          recover=lambda err, a: pb.EndEpisodeResponse() if self._ended_already(err, a) else None)
+        return int(resp.decisions)
+
+    def episode(self, seed: int | None = None, budget_ms: int | None = None, *, episode_id: str | None = None,
+                max_iterations: int | None = None, execute_actions: int | None = None, **overrides) -> Episode:
+        """Start an episode; use as ``with client.episode(...) as ep: ep.act(obs)`` (ended on exit)."""
+        resp, replica = self.start_episode(episode_id, seed, budget_ms, **overrides)
+        return Episode(self, resp, replica, max_iterations=max_iterations, execute_actions=execute_actions)
+
+    def stream(self, replica: str | None = None) -> ActStream:
+        """An ActStream on one replica (the first by default)."""
+        return ActStream(self, replica or self.replicas[0])
+
+    def close(self) -> None:
+        for ch in self._channels.values():
+            ch.close()
+        self._channels.clear()
+        self._stubs.clear()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __getstate__(self):  # picklable (for farm workers): channels are rebuilt lazily
+        state = self.__dict__.copy()
+        state["_channels"], state["_stubs"] = {}, {}
+        return state
+
+
+class Episode:
+    """An open episode: ``act(obs) -> action``; ``last`` is the last ActResult. Ends on ``close()`` / ``with`` exit.
+
+    id, seed, settings (pb.PlannerSettings, all set), default_budget_ms: what StartEpisode answered; replica: the
+    server it lives on; decisions: Acts answered so far; results: every ActResult if keep_results is set.
+    """
+
+    def __init__(self, backend, start_response, replica: str, *, max_iterations: int | None = None,
+                 execute_actions: int | None = None, keep_results: bool = False):
+        self._backend = backend
+        self.start_response = start_response
+        self.id: str = start_response.episode_id
+        self.seed: int = int(start_response.seed)
+        self.default_budget_ms: int = int(start_response.default_budget_ms)
+        self.settings = start_response.settings
+        self.replica = replica
+        self.max_iterations = max_iterations
+        self.execute_actions = execute_actions
+        self.last: ActResult | None = None
+        self.decisions = 0
+        self.closed = False
+        self.end_decisions: int | None = None
+        self.results: list[ActResult] | None = [] if keep_results else None
+
+    def _args(self, budget_ms, max_iterations, execute_actions):
+        return (budget_ms if budget_ms is not None else (self.default_budget_ms or None),
+                max_iterations if max_iterations is not None else self.max_iterations,
+                execute_actions if execute_actions is not None else self.execute_actions)
+
+    def _record(self, result: ActResult) -> np.ndarray:
+        self.last = result
+        self.decisions = result.decision or self.decisions + 1
+        if self.results is not None:
+            self.results.append(result)
+        return result.action
+
+    def act(self, obs, *, budget_ms: int | None = None, max_iterations: int | None = None,
+            execute_actions: int | None = None, timeout: float | None = None) -> np.ndarray:
+        if self.closed:
+            raise RuntimeError(f"episode {self.id} is closed")
+        budget_ms, max_iterations, execute_actions = self._args(budget_ms, max_iterations, execute_actions)
+        budget_for_timeout = budget_ms
+        # The episode's default budget applies server-side; send a budget only when the caller set one.
+        sent_budget = budget_ms if budget_ms != (self.default_budget_ms or None) else None
+        result = self._backend.act(self.id, obs, budget_ms=sent_budget, max_iterations=max_iterations,
+                                   execute_actions=execute_actions,
+                                   timeout=timeout if timeout is not None else
+                                   self._backend_timeout(budget_for_timeout), replica=self.replica)
+        return self._record(result)
+
+    def _backend_timeout(self, budget_ms):
+        client = getattr(self._backend, "client", self._backend)
+        return client._act_timeout(budget_ms, None)
+
+    def close(self) -> int | None:
+        """End the episode on the server (once); its decision count, None if the server no longer had it."""
+        if self.closed:
+            return self.end_decisions
+        self.closed = True
+        try:
+            self.end_decisions = self._backend.end_episode(self.id, replica=self.replica)
+        except EpisodeNotFound:
+            self.end_decisions = None
+        return self.end_decisions
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            self.close()
+        except LmapError:
+            if exc_type is None:
+                raise  # a failing EndEpisode must not hide the exception that ended the block
+
+
+_END = object()
+
+
+class ActStream:
+    """One ActStream call bound to one replica: ``start``/``act``/``end`` as on the client, one request at a time
+    (responses are matched by request_id). Errors answer their request as typed exceptions; the stream stays
+    open. Not retried. Use ``with client.stream() as s: with s.episode(...) as ep: ...``."""
+
+    def __init__(self, client: PlannerClient, replica: str):
+        self.client = client
+        self.replica = replica
+        self._requests: queue.Queue = queue.Queue()
+        self._lock = threading.Lock()
+        self._next_id = 0
+        self._responses = client._stub(replica).ActStream(iter(self._requests.get, _END), metadata=client.metadata)
+        self.closed = False
+
+    def _roundtrip(self, kind: str, msg):
+        with self._lock:
+            if self.closed:
+                raise RuntimeError("stream is closed")
+            self._next_id += 1
+            rid = self._next_id
+            self._requests.put(pb.StreamRequest(request_id=rid, **{kind: msg}))
+            try:
+                resp = next(self._responses)
+            except StopIteration:
+                self.closed = True
+                raise Unavailable(grpc.StatusCode.UNAVAILABLE, "stream ended by the server", replica=self.replica,
+                                  method="ActStream") from None
+            except grpc.RpcError as e:
+                self.closed = True
+                raise from_rpc_error(e, self.replica, "ActStream") from None
+        return _stream_result(resp, rid, self.replica)
+
+    def start(self, episode_id: str | None = None, seed: int | None = None, budget_ms: int | None = None, **overrides):
+        """pb.StartEpisodeResponse. With several replicas a fresh id is drawn that routes to this stream's one."""
+        if episode_id is None and len(self.client.replicas) > 1:
+            episode_id = episode_id_for(self.client.ring, self.replica)
+        req, _ = self.client._start_request(episode_id, seed, budget_ms, overrides)
+        return self._roundtrip("start", req).started
+
+    def act(self, episode_id: str, obs, budget_ms: int | None = None, max_iterations: int | None = None,
+            execute_actions: int | None = None, timeout: float | None = None, replica: str | None = None) -> ActResult:
+        req = self.client._act_request(episode_id, obs, budget_ms, max_iterations, execute_actions)
+        t0 = time.perf_counter()
+        resp = self._roundtrip("act", req)
+        return ActResult.from_pb(resp.action, time.perf_counter() - t0, episode_id, self.replica)
+
+    def end_episode(self, episode_id: str, replica: str | None = None) -> int:
+        return int(self._roundtrip("end", pb.EndEpisodeRequest(episode_id=episode_id)).ended.decisions)
+
+    end = end_episode
+
+    def episode(self, seed: int | None = None, budget_ms: int | None = None, *, episode_id: str | None = None,
+                max_iterations: int | None = None, execute_actions: int | None = None, **overrides) -> Episode:
+        resp = self.start(episode_id, seed, budget_ms, **overrides)
+        return Episode(self, resp, self.replica, max_iterations=max_iterations, execute_actions=execute_actions)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self._requests.put(_END)
+            try:
+                for _ in self._responses:  # drain until the server closes its side
+                    pass
+            except grpc.RpcError:
+                pass
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _stream_result(resp, rid: int, replica: str):
+    if resp.request_id != rid:
+        raise ServerError(grpc.StatusCode.INTERNAL, f"stream answered request {resp.request_id}, expected {rid}",
+                          replica=replica, method="ActStream")
+    if resp.WhichOneof("response") == "error":
+        e = resp.error
+        raise make_error(e.code, e.message, e.field, e.reason, replica, "ActStream")
+    return resp
+
+
+# ---------------------------------------------------------------------------------------------------------- async
+
+
+class AsyncPlannerClient(_Base):
+    """The asyncio (grpc.aio) twin of PlannerClient; create and use it inside one running event loop."""
+
+    def _stub(self, replica: str):
+        stub = self._stubs.get(replica)
+        if stub is None:
+            target, creds = self._credentials(replica)
+            ch = (grpc.aio.secure_channel(target, creds, options=self._options) if creds
+                  else grpc.aio.insecure_channel(target, options=self._options))
+            self._channels[replica] = ch
+            stub = self._stubs[replica] = pb_grpc.PlannerStub(ch)
+        return stub
+
+    async def _call(self, replica: str, method: str, request, *, timeout: float | None, retry: bool,
+                    recover: Callable[[LmapError, int], Any] | None = None):
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                return await getattr(self._stub(replica), method)(request, timeout=timeout, metadata=self.metadata)
+            except grpc.RpcError as e:
+                err = from_rpc_error(e, replica, method)
+            if retry and attempt < self.retry.max_attempts:
+                if err.code in self.retry.codes:
+                    await asyncio.sleep(self.retry.backoff(attempt))
+                    continue
+                if recover is not None:
+                    out = recover(err, attempt)
+                    if asyncio.iscoroutine(out):
+                        out = await out
+                    if out is _RETRY:
+                        continue
+                    if out is not None:
+                        return out
+            raise err
+
+    async def get_model_info(self, replica: str | None = None, timeout: float | None = None):
+        return await self._call(replica or self.replicas[0], "GetModelInfo", pb.GetModelInfoRequest(),
+                                timeout=timeout or self.timeout_s, retry=True)
+
+    async def get_model_infos(self) -> dict[str, Any]:
+        infos = await asyncio.gather(*(self.get_model_info(r) for r in self.replicas))
+        return dict(zip(self.replicas, infos, strict=True))
+
+    async def start_episode(self, episode_id: str | None = None, seed: int | None = None,
+                            budget_ms: int | None = None, timeout: float | None = None, **overrides):
+        req, replica = self._start_request(episode_id, seed, budget_ms, overrides)
+
+        async def recover(err, attempt):
+            if self._started_exists(err, attempt):
+                await self.end_episode(req.episode_id, replica=replica)
+                return _RETRY
+            return None
+
+        resp = await self._call(replica, "StartEpisode", req, timeout=timeout or self.timeout_s,
+                                retry=bool(req.episode_id), recover=recover)
+        return resp, replica
+
+    async def act(self, episode_id: str, obs, budget_ms: int | None = None, max_iterations: int | None = None,
+                  execute_actions: int | None = None, timeout: float | None = None,
+                  replica: str | None = None) -> ActResult:
+        replica = replica or self.replica_for(episode_id)
+        req = self._act_request(episode_id, obs, budget_ms, max_iterations, execute_actions)
+        t0 = time.perf_counter()
+        resp = await self._call(replica, "Act", req, timeout=self._act_timeout(budget_ms, timeout), retry=False)
+        return ActResult.from_pb(resp, time.perf_counter() - t0, episode_id, replica)
+
+    async def end_episode(self, episode_id: str, replica: str | None = None, timeout: float | None = None) -> int:
+        replica = replica or self.replica_for(episode_id)
+        resp = await self._call(replica, "EndEpisode", pb.EndEpisodeRequest(episode_id=episode_id),
+                                timeout=timeout or self.timeout_s, retry=True,
+                                recover=lambda err, a: pb.EndEpisodeResponse() if self._ended_already(err, a) else None)
+        return int(resp.decisions)
+
+    def episode(self, seed: int | None = None, budget_ms: int | None = None, *, episode_id: str | None = None,
+                max_iterations: int | None = None, execute_actions: int | None = None,
+                **overrides) -> _AsyncEpisodeContext:
+        """``async with client.episode(...) as ep`` (or ``ep = await client.episode(...)``)."""
+        return _AsyncEpisodeContext(self, lambda: self.start_episode(episode_id, seed, budget_ms, **overrides),
+                                    max_iterations, execute_actions)
+
+    def stream(self, replica: str | None = None) -> AsyncActStream:
+        return AsyncActStream(self, replica or self.replicas[0])
+
+    async def close(self) -> None:
+        for ch in self._channels.values():
+            await ch.close()
+        self._channels.clear()
+        self._stubs.clear()
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+
+class AsyncEpisode(Episode):
+    """Episode with ``await act(obs)`` and ``await close()``."""
+
+    async def act(self, obs, *, budget_ms: int | None = None, max_iterations: int | None = None,  # type: ignore[override]
+                  execute_actions: int | None = None, timeout: float | None = None) -> np.ndarray:
+        if self.closed:
+            raise RuntimeError(f"episode {self.id} is closed")
+        budget_ms, max_iterations, execute_actions = self._args(budget_ms, max_iterations, execute_actions)
+        sent_budget = budget_ms if budget_ms != (self.default_budget_ms or None) else None
+        result = await self._backend.act(self.id, obs, budget_ms=sent_budget, max_iterations=max_iterations,
+                                         execute_actions=execute_actions,
+                                         timeout=timeout if timeout is not None else self._backend_timeout(budget_ms),
+                                         replica=self.replica)
+        return self._record(result)
+
+    async def close(self) -> int | None:  # type: ignore[override]
+        if self.closed:
+            return self.end_decisions
+        self.closed = True
+        try:
+            self.end_decisions = await self._backend.end_episode(self.id, replica=self.replica)
+        except EpisodeNotFound:
+            self.end_decisions = None
+        return self.end_decisions
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, exc_type, exc, tb) -> None:
+        try:
+            await self.close()
+        except LmapError:
+            if exc_type is None:
+                raise
+
+
+class _AsyncEpisodeContext:
+    def __init__(self, backend, start, max_iterations, execute_actions):
+        self._backend, self._start = backend, start
+        self._kw = {"max_iterations": max_iterations, "execute_actions": execute_actions}
+        self.episode: AsyncEpisode | None = None
+
+    async def _open(self) -> AsyncEpisode:
+        out = await self._start()
+        resp, replica = out if isinstance(out, tuple) else (out, self._backend.replica)
+        self.episode = AsyncEpisode(self._backend, resp, replica, **self._kw)
+        return self.episode
+
+    def __await__(self):
+        return self._open().__await__()
+
+    async def __aenter__(self) -> AsyncEpisode:
+        return await self._open()
+
+    async def __aexit__(self, exc_type, exc, tb) -> None:
+        if self.episode is not None:
+            await self.episode.__aexit__(exc_type, exc, tb)
+
+
+class AsyncActStream:
+    """The asyncio twin of ActStream (one request in flight at a time; an asyncio.Lock orders them)."""
+
+    def __init__(self, client: AsyncPlannerClient, replica: str):
+        self.client = client
+        self.replica = replica
+        self._call = None
+        self._lock = asyncio.Lock()
+        self._next_id = 0
+        self.closed = False
+
+    async def _roundtrip(self, kind: str, msg):
+        async with self._lock:
+            if self.closed:
+                raise RuntimeError("stream is closed")
+            if self._call is None:
+                self._call = self.client._stub(self.replica).ActStream(metadata=self.client.metadata)
+            self._next_id += 1
+            rid = self._next_id
+            try:
+                await self._call.write(pb.StreamRequest(request_id=rid, **{kind: msg}))
+                resp = await self._call.read()
+            except grpc.RpcError as e:
+                self.closed = True
+                raise from_rpc_error(e, self.replica, "ActStream") from None
+            if resp is grpc.aio.EOF:
+                self.closed = True
+                raise Unavailable(grpc.StatusCode.UNAVAILABLE, "stream ended by the server", replica=self.replica,
+                                  method="ActStream")
+        return _stream_result(resp, rid, self.replica)
+
+    async def start(self, episode_id: str | None = None, seed: int | None = None, budget_ms: int | None = None,
+                    **overrides):
+        if episode_id is None and len(self.client.replicas) > 1:
+            episode_id = episode_id_for(self.client.ring, self.replica)
+        req, _ = self.client._start_request(episode_id, seed, budget_ms, overrides)
+        return (await self._roundtrip("start", req)).started
+
+    async def act(self, episode_id: str, obs, budget_ms: int | None = None, max_iterations: int | None = None,
+                  execute_actions: int | None = None, timeout: float | None = None,
+                  replica: str | None = None) -> ActResult:
+        req = self.client._act_request(episode_id, obs, budget_ms, max_iterations, execute_actions)
+        t0 = time.perf_counter()
+        resp = await self._roundtrip("act", req)
+        return ActResult.from_pb(resp.action, time.perf_counter() - t0, episode_id, self.replica)
+
+    async def end_episode(self, episode_id: str, replica: str | None = None) -> int:
+        return int((await self._roundtrip("end", pb.EndEpisodeRequest(episode_id=episode_id))).ended.decisions)
+
+    end = end_episode
+
+    def episode(self, seed: int | None = None, budget_ms: int | None = None, *, episode_id: str | None = None,
+                max_iterations: int | None = None, execute_actions: int | None = None,
+                **overrides) -> _AsyncEpisodeContext:
+        return _AsyncEpisodeContext(self, lambda: self.start(episode_id, seed, budget_ms, **overrides),
+                                    max_iterations, execute_actions)
+
+    async def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            if self._call is not None:
+                await self._call.done_writing()
+                try:
+                    while await self._call.read() is not grpc.aio.EOF:
+                        pass
+                except grpc.RpcError:
+                    pass
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+
+__all__ = [
+    "NO_RETRY", "ActResult", "ActStream", "AsyncActStream", "AsyncEpisode", "AsyncPlannerClient", "Episode",
+    "LmapError", "PlannerClient", "RetryPolicy", "message_dict", "parse_override", "settings_message",
+]
