@@ -129,13 +129,14 @@ def message_dict(msg) -> dict[str, Any]:
     """A flat dict of a message's fields (nested messages as dicts; unset optional fields left out)."""
     out: dict[str, Any] = {}
     for f in msg.DESCRIPTOR.fields:
-        if f.has_presence and f.message_type is None and not msg.HasField(f.name):
+        repeated = f.is_repeated if hasattr(f, "is_repeated") else f.label == f.LABEL_REPEATED
+        if not repeated and f.has_presence and f.message_type is None and not msg.HasField(f.name):
             continue
         value = getattr(msg, f.name)
-        if f.message_type is not None:
+        if repeated:
+            value = [message_dict(v) for v in value] if f.message_type is not None else list(value)
+        elif f.message_type is not None:
             value = message_dict(value)
-        elif f.label == f.LABEL_REPEATED:
-            value = list(value)
         out[f.name] = value
     return out
 

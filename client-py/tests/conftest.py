@@ -39,3 +39,26 @@ def make_run(run_dir: Path, env_id: str, rows: list[tuple[int, float, bool]], ob
 @pytest.fixture
 def hopper_actor() -> ActorPolicy:
     return tiny_actor(11, 3, seed=1, meta={"env_id": "lmap/HopperModNoise-v0", "seed": 3, "sac_steps": 4242})
+
+
+@pytest.fixture
+def fixture_servers():
+    """Factory of in-process fixture planner servers (tests/planner_fixture.py), stopped after the test."""
+    from planner_fixture import FixtureServer
+
+    started = []
+
+    def make(n: int = 1, **kwargs):
+        for _ in range(n):
+            started.append(FixtureServer(**kwargs))
+        return started[-n:]
+
+    yield make
+    for s in started:
+        s.stop()
+
+
+@pytest.fixture
+def fixture_server(fixture_servers):
+    """One in-process fixture planner server (obs_dim 3, act_dim 1, macro_len 3: the currency env's sizes)."""
+    return fixture_servers(1)[0]

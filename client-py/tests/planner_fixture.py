@@ -7,7 +7,8 @@ d of an episode with seed s is a deterministic function of (s, d, observation), 
 numpy conversion exactly (``expected_macro``).
 
 Test hooks: ``fail_next[method]`` (a list of (code, message, field, reason) popped one per call),
-``calls`` (a Counter of RPCs), ``metadata`` (the invocation metadata of every call), ``act_delay_s``,
+``lose_answer[method]`` (run the call, then answer UNAVAILABLE, as when a response is lost), ``calls`` (a Counter
+of RPCs), ``metadata`` (the invocation metadata of every call), ``act_delay_s``,
 ``require_token``.
 """
 
@@ -59,6 +60,7 @@ class FixturePlannerServicer(pb_grpc.PlannerServicer):
         self.calls: Counter[str] = Counter()
         self.metadata: list[dict[str, str]] = []
         self.fail_next: dict[str, list[tuple]] = {}
+        self.lose_answer: Counter[str] = Counter()  # run the call, then answer UNAVAILABLE (a lost response)
         self.act_delay_s = 0.0
         self._seed_counter = 1000
 
@@ -89,7 +91,13 @@ class FixturePlannerServicer(pb_grpc.PlannerServicer):
     def _unary(self, method, handler, request, context):
         try:
             self._enter(method, context)
-            return handler(request)
+            out = handler(request)
+            with self.lock:
+                lose = self.lose_answer[method] > 0
+                self.lose_answer[method] -= lose
+            if lose:
+                raise Abort(grpc.StatusCode.UNAVAILABLE, "connection reset after the call ran")
+            return out
         except Abort as a:
             self._abort(context, a)
 

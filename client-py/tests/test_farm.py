@@ -1,0 +1,211 @@
+"""The evaluation farm: worker processes, the random / actor: / lmap policies, outputs and determinism."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from conftest import tiny_actor
+from planner_fixture import expected_macro
+
+from lmap_client import evaluate as cli
+from lmap_client.farm import (
+    CSV_COLUMNS,
+    NONDETERMINISTIC_COLUMNS,
+    FarmConfig,
+    action_rng,
+    evaluate,
+    planner_seed,
+    write_outputs,
+)
+from lmap_client.routing import HashRing
+
+ENV = "lmap/CurrencyExchange-v0"
+
+
+def _deterministic(rows):
+    def norm(v):
+        return None if isinstance(v, float) and np.isnan(v) else v
+
+    return [{k: norm(v) for k, v in r.items() if k in CSV_COLUMNS and k not in NONDETERMINISTIC_COLUMNS}
+            for r in rows]
+
+
+def _replay(env_id, env_seed, choose):
+    """Return and length of one episode, replayed here with the farm's seeding rules."""
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=env_seed)
+    total, n, done = 0.0, 0, False
+    d = 0
+    while not done:
+        d += 1
+        for a in choose(obs, d):
+            obs, r, term, trunc, _ = env.step(a)
+            total += r
+            n += 1
+            done = term or trunc
+            if done:
+                break
+    return total, n
+
+
+def test_seeds():
+    assert planner_seed(5) == planner_seed(5) != planner_seed(6)
+    assert 0 <= planner_seed(0) < 2**63
+    assert action_rng(3).uniform() == action_rng(3).uniform() != action_rng(4).uniform()
+
+
+@pytest.fixture
+def actor_path(tmp_path):
+    path = tmp_path / "actor.npz"
+    tiny_actor(3, 1, seed=4).save(path)
+    return path
+
+
+def test_random_and_actor_over_two_workers(tmp_path, actor_path):
+    for policy in ("random", f"actor:{actor_path}"):
+        cfg = FarmConfig(env_id=ENV, policy=policy, episodes=6, workers=2, seed=100)
+        res = evaluate(cfg, progress=False)
+        assert [r["episode"] for r in res.rows] == list(range(6))
+        here = f"{os.uname().nodename}:{os.getpid()}"
+        assert all(r["worker"] != here for r in res.rows) and all(not r["error"] for r in res.rows)
+        # independent replay: env seed base+k, actions from action_rng(base+k)
+        actor = tiny_actor(3, 1, seed=4)
+        for r in res.rows:
+            rng = action_rng(r["env_seed"])
+            if policy == "random":
+                choose = lambda obs, d, rng=rng: [rng.uniform(np.array([-1.0]), np.array([1.0]))]
+            else:
+                choose = lambda obs, d, rng=rng, actor=actor: [actor.act(obs, rng)[0]]
+            ret, n = _replay(ENV, 100 + r["episode"], choose)
+            assert r["env_seed"] == 100 + r["episode"]
+            assert r["return"] == pytest.approx(ret, abs=1e-9) and r["length"] == n == r["decisions"]
+        # the same seeds on one in-process worker give the same table
+        again = evaluate(FarmConfig(env_id=ENV, policy=policy, episodes=6, workers=1, seed=100), progress=False)
+        assert all(r["worker"] == here for r in again.rows)
+        assert _deterministic(again.rows) == _deterministic(res.rows)
+        other = evaluate(FarmConfig(env_id=ENV, policy=policy, episodes=6, workers=1, seed=101), progress=False)
+        assert [r["return"] for r in other.rows] != [r["return"] for r in res.rows]
+
+        s = res.summary
+        assert s["episodes"] == 6 and s["failed"] == 0 and s["normalized_score"] is None  # currency: raw only
+        rets = [r["return"] for r in res.rows]
+        assert s["return"]["mean"] == pytest.approx(np.mean(rets))
+        assert s["return"]["stderr"] == pytest.approx(np.std(rets, ddof=1) / np.sqrt(6))
+        assert s["return"]["cvar0.1"] == pytest.approx(min(rets))
+        assert s["latency_ms"]["decisions"] == sum(r["decisions"] for r in res.rows)
+        assert s["iterations_per_decision"] is None
+
+        out = tmp_path / policy.split(":")[0]
+        write_outputs(res, out)
+        with open(out / "episodes.csv") as f:
+            reader = csv.DictReader(f)
+            assert reader.fieldnames == CSV_COLUMNS
+            csv_rows = list(reader)
+        assert len(csv_rows) == 6 and float(csv_rows[2]["return"]) == pytest.approx(rets[2])
+        data = json.loads((out / "results.json").read_text())
+        assert data["summary"]["return"]["mean"] == pytest.approx(s["return"]["mean"])
+        assert data["config"]["policy"] == policy and data["csv_columns"] == CSV_COLUMNS
+
+
+def test_normalized_score_for_locomotion_and_given_refs():
+    cfg = FarmConfig(env_id="lmap/HopperNoNoise-v0", policy="random", episodes=2, max_steps=5)
+    res = evaluate(cfg, progress=False)
+    r = res.rows[0]
+    assert r["length"] <= 5 and r["normalized_score"] == pytest.approx(100 * (r["return"] + 20.272305) /
+                                                                       (3234.3 + 20.272305))
+    assert res.summary["normalized_score"]["mean"] == pytest.approx(np.mean([x["normalized_score"] for x in res.rows]))
+    res2 = evaluate(FarmConfig(env_id=ENV, policy="random", episodes=2, ref=(0.0, 200.0)), progress=False)
+    assert res2.rows[1]["normalized_score"] == pytest.approx(res2.rows[1]["return"] / 2.0)
+
+
+def _expected_lmap_return(env_seed, execute):
+    seed = planner_seed(env_seed)
+
+    def choose(obs, d):
+        return expected_macro(seed, d, np.asarray(obs, np.float32), 3, 1)[:execute]
+
+    return _replay(ENV, env_seed, choose)
+
+
+def test_lmap_policy_against_fixture_servers(fixture_servers, tmp_path):
+    servers = fixture_servers(2)
+    addrs = [s.address for s in servers]
+    cfg = FarmConfig(env_id=ENV, policy="lmap", episodes=6, workers=2, seed=7, servers=addrs, budget_ms=30,
+                     execute_actions=2, max_iterations=12, overrides={"depth": 2})
+    res = evaluate(cfg, progress=False)
+    ring = HashRing(addrs)
+    for r in res.rows:
+        assert not r["error"], r["error"]
+        assert r["replica"] in addrs and r["replica"] == ring.node_for(r["episode_id"])
+        assert r["planner_seed"] == planner_seed(r["env_seed"])
+        assert r["iterations_mean"] == 12 and r["budget_cut_frac"] == 0.0
+        ret, n = _expected_lmap_return(r["env_seed"], 2)
+        assert r["return"] == pytest.approx(ret, rel=1e-6) and r["length"] == n
+        assert r["decisions"] == -(-n // 2)  # two actions per Act
+    for s in servers:
+        assert not s.servicer.episodes  # every episode was ended
+    assert sum(s.servicer.calls["StartEpisode"] for s in servers) == 6
+    assert sum(s.servicer.calls["Act"] for s in servers) == sum(r["decisions"] for r in res.rows)
+    summ = res.summary
+    assert summ["iterations_per_decision"]["mean"] == 12
+    assert sum(summ["episodes_per_replica"].values()) == 6
+    assert set(res.model_info) == set(addrs) and res.model_info[addrs[0]]["obs_dim"] == 3
+    write_outputs(res, tmp_path)
+    with open(tmp_path / "episodes.csv") as f:
+        assert {row["replica"] for row in csv.DictReader(f)} <= set(addrs)
+
+    # the stream path and a single in-process worker give the same episodes
+    cfg1 = FarmConfig(env_id=ENV, policy="lmap", episodes=6, workers=1, seed=7, servers=addrs, budget_ms=30,
+                      execute_actions=2, max_iterations=12, overrides={"depth": 2}, stream=True)
+    res1 = evaluate(cfg1, progress=False)
+    assert [r["return"] for r in res1.rows] == [r["return"] for r in res.rows]
+    assert sum(s.servicer.calls["ActStream"] for s in servers) == 2  # one stream per replica in the worker
+
+
+def test_failed_episodes_are_recorded_and_exit_nonzero(fixture_server, tmp_path, capsys):
+    from grpc import StatusCode
+
+    fixture_server.servicer.fail_next["Act"] = [(StatusCode.RESOURCE_EXHAUSTED, "observation: busy", "", "")]
+    rc = cli.main(["--env", ENV, "--policy", "lmap", "--server", fixture_server.address, "--episodes", "3",
+                   "--out", str(tmp_path), "--no-progress", "-o", "depth=2", "--token", "t0k"])
+    assert rc == 1
+    with open(tmp_path / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows[0]["error"].startswith("ResourceExhausted") and not rows[1]["error"]
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert data["summary"]["failed"] == 1 and data["summary"]["episodes"] == 2
+    assert data["config"]["token"] == "<redacted>" and data["config"]["overrides"] == {"depth": 2}
+    assert "policy=lmap" in capsys.readouterr().out
+    assert not fixture_server.servicer.episodes  # the failed episode was ended too
+
+
+def test_cli_random_with_plots(tmp_path, capsys):
+    rc = cli.main(["--env", ENV, "--policy", "random", "--episodes", "4", "--seed", "3", "--out", str(tmp_path),
+                   "--plots", "--no-progress"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "return" in out and "CVaR0.1" in out and "decision latency" in out
+    assert (tmp_path / "results.json").exists() and (tmp_path / "episodes.csv").exists()
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        assert not (tmp_path / "returns.png").exists()
+    else:
+        assert (tmp_path / "returns.png").stat().st_size > 0 and (tmp_path / "latency.png").stat().st_size > 0
+    with pytest.raises(SystemExit):
+        cli.main(["--env", ENV, "--policy", "lmap", "--server", ""])
+    with pytest.raises(SystemExit):
+        cli.main(["--env", ENV, "--policy", "nonsense"])
+
+
+def test_ray_local_cluster():
+    pytest.importorskip("ray")
+    cfg = FarmConfig(env_id=ENV, policy="random", episodes=4, workers=2, seed=5)
+    res = evaluate(cfg, ray_address="local", progress=False)
+    local = evaluate(FarmConfig(env_id=ENV, policy="random", episodes=4, workers=1, seed=5), progress=False)
+    assert _deterministic(res.rows) == _deterministic(local.rows)
