@@ -56,7 +56,13 @@ pub struct Manifest {
 }
 
 impl Manifest {
-    pub fn new(env: EnvConfig, shape: TokenShape, model: ModelConfig, loss: VqLossConfig, normalization: Normalizer) -> Self {
+    pub fn new(
+        env: EnvConfig,
+        shape: TokenShape,
+        model: ModelConfig,
+        loss: VqLossConfig,
+        normalization: Normalizer,
+    ) -> Self {
         Self {
             format: FORMAT.into(),
             format_version: FORMAT_VERSION,
@@ -77,16 +83,26 @@ impl Manifest {
             return bad(format!("format: {:?}, expected {FORMAT:?}", self.format));
         }
         if self.format_version != FORMAT_VERSION {
-            return bad(format!("format_version: {}, this build reads {FORMAT_VERSION}", self.format_version));
+            return bad(format!(
+                "format_version: {}, this build reads {FORMAT_VERSION}",
+                self.format_version
+            ));
         }
-        self.env.validate().map_err(|e| ModelError::Checkpoint(format!("env.{e}")))?;
-        self.model.validate().map_err(|e| ModelError::Checkpoint(format!("model.{e}")))?;
+        self.env
+            .validate()
+            .map_err(|e| ModelError::Checkpoint(format!("env.{e}")))?;
+        self.model
+            .validate()
+            .map_err(|e| ModelError::Checkpoint(format!("model.{e}")))?;
         let s = self.shape;
         if s.obs_dim == 0 || s.act_dim == 0 {
             return bad("shape.obs_dim: observation and action sizes must be at least 1".into());
         }
         if s.macro_len != self.env.macro_len {
-            return bad(format!("shape.macro_len: {} but env.macro_len is {}", s.macro_len, self.env.macro_len));
+            return bad(format!(
+                "shape.macro_len: {} but env.macro_len is {}",
+                s.macro_len, self.env.macro_len
+            ));
         }
         if s.tokens_per_window != self.env.tokens_per_window {
             return bad(format!(
@@ -110,14 +126,20 @@ pub struct Checkpoint {
 
 impl std::fmt::Debug for Checkpoint {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Checkpoint").field("dir", &self.dir).field("manifest", &self.manifest).finish()
+        f.debug_struct("Checkpoint")
+            .field("dir", &self.dir)
+            .field("manifest", &self.manifest)
+            .finish()
     }
 }
 
 /// Writes named tensors; safetensors wants them contiguous and on the CPU.
 pub fn save_tensors(vs: &nn::VarStore, path: &Path) -> Result<(), ModelError> {
-    let mut named: Vec<(String, Tensor)> =
-        vs.variables().into_iter().map(|(k, v)| (k, v.to_device(Device::Cpu).contiguous())).collect();
+    let mut named: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .map(|(k, v)| (k, v.to_device(Device::Cpu).contiguous()))
+        .collect();
     named.sort_by(|a, b| a.0.cmp(&b.0));
     Tensor::write_safetensors(&named, path)
         .map_err(|e| ModelError::Io(format!("{}: cannot write weights: {e}", path.display())))
@@ -126,9 +148,15 @@ pub fn save_tensors(vs: &nn::VarStore, path: &Path) -> Result<(), ModelError> {
 /// Loads a weight file into a VarStore whose variables are already created, checking that the
 /// file holds exactly those names with exactly those shapes.
 pub fn load_tensors(vs: &mut nn::VarStore, path: &Path) -> Result<(), ModelError> {
-    let file = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let loaded = Tensor::read_safetensors(path)
-        .map_err(|e| ModelError::Checkpoint(format!("{file}: unreadable weight file (truncated or corrupt?): {e}")))?;
+    let file = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let loaded = Tensor::read_safetensors(path).map_err(|e| {
+        ModelError::Checkpoint(format!(
+            "{file}: unreadable weight file (truncated or corrupt?): {e}"
+        ))
+    })?;
     let mut loaded: BTreeMap<String, Tensor> = loaded.into_iter().collect();
     let expected = vs.variables();
     let mut names: Vec<&String> = expected.keys().collect();
@@ -136,7 +164,9 @@ pub fn load_tensors(vs: &mut nn::VarStore, path: &Path) -> Result<(), ModelError
     for name in names {
         let target = &expected[name];
         let Some(t) = loaded.remove(name) else {
-            return Err(ModelError::Checkpoint(format!("{file}: tensor {name} is missing")));
+            return Err(ModelError::Checkpoint(format!(
+                "{file}: tensor {name} is missing"
+            )));
         };
         if t.size() != target.size() {
             return Err(ModelError::Checkpoint(format!(
@@ -146,25 +176,33 @@ pub fn load_tensors(vs: &mut nn::VarStore, path: &Path) -> Result<(), ModelError
             )));
         }
         if t.kind() != Kind::Float {
-            return Err(ModelError::Checkpoint(format!("{file}: tensor {name} is {:?}, expected float32", t.kind())));
+            return Err(ModelError::Checkpoint(format!(
+                "{file}: tensor {name} is {:?}, expected float32",
+                t.kind()
+            )));
         }
         let finite = t.isfinite().all().int64_value(&[]) == 1;
         if !finite {
-            return Err(ModelError::Checkpoint(format!("{file}: tensor {name} contains NaN or Inf")));
+            return Err(ModelError::Checkpoint(format!(
+                "{file}: tensor {name} contains NaN or Inf"
+            )));
         }
         tch::no_grad(|| target.shallow_clone().copy_(&t.to_device(target.device())));
     }
     if let Some(extra) = loaded.keys().next() {
-        return Err(ModelError::Checkpoint(format!("{file}: unexpected tensor {extra} (not in the manifest's model)")));
+        return Err(ModelError::Checkpoint(format!(
+            "{file}: unexpected tensor {extra} (not in the manifest's model)"
+        )));
     }
     Ok(())
 }
 
 pub fn read_manifest(dir: &Path) -> Result<Manifest, ModelError> {
     let path = dir.join(MANIFEST_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|e| ModelError::Checkpoint(format!("{}: {e}", path.display())))?;
-    let manifest: Manifest =
-        serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint(format!("{MANIFEST_FILE}: {e}")))?;
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| ModelError::Checkpoint(format!("{}: {e}", path.display())))?;
+    let manifest: Manifest = serde_json::from_str(&text)
+        .map_err(|e| ModelError::Checkpoint(format!("{MANIFEST_FILE}: {e}")))?;
     manifest.validate()?;
     Ok(manifest)
 }
@@ -173,7 +211,8 @@ pub fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<(), ModelError>
     std::fs::create_dir_all(dir).map_err(|e| ModelError::Io(format!("{}: {e}", dir.display())))?;
     let text = serde_json::to_string_pretty(manifest).map_err(|e| ModelError::Io(e.to_string()))?;
     let path = dir.join(MANIFEST_FILE);
-    std::fs::write(&path, text + "\n").map_err(|e| ModelError::Io(format!("{}: {e}", path.display())))
+    std::fs::write(&path, text + "\n")
+        .map_err(|e| ModelError::Io(format!("{}: {e}", path.display())))
 }
 
 /// Builds the VQ-VAE the manifest describes, in a fresh VarStore.
@@ -194,16 +233,27 @@ impl Checkpoint {
     pub fn load(dir: &Path, device: Device) -> Result<Self, ModelError> {
         let manifest = read_manifest(dir)?;
         if manifest.vqvae.is_none() {
-            return Err(ModelError::Checkpoint("vqvae: the manifest records no trained VQ-VAE".into()));
+            return Err(ModelError::Checkpoint(
+                "vqvae: the manifest records no trained VQ-VAE".into(),
+            ));
         }
         if manifest.prior.is_none() {
-            return Err(ModelError::Checkpoint("prior: the manifest records no trained prior".into()));
+            return Err(ModelError::Checkpoint(
+                "prior: the manifest records no trained prior".into(),
+            ));
         }
         let (mut vqvae_vs, vqvae) = new_vqvae(&manifest, device);
         load_tensors(&mut vqvae_vs, &dir.join(VQVAE_FILE))?;
         let (mut prior_vs, prior) = new_prior(&manifest, device);
         load_tensors(&mut prior_vs, &dir.join(PRIOR_FILE))?;
-        Ok(Self { dir: dir.to_path_buf(), manifest, vqvae_vs, vqvae, prior_vs, prior })
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            manifest,
+            vqvae_vs,
+            vqvae,
+            prior_vs,
+            prior,
+        })
     }
 
     pub fn save(&self, dir: &Path) -> Result<(), ModelError> {
@@ -217,7 +267,9 @@ impl Checkpoint {
         let mut h = Sha256::new();
         for f in [MANIFEST_FILE, VQVAE_FILE, PRIOR_FILE] {
             let p = self.dir.join(f);
-            h.update(std::fs::read(&p).map_err(|e| ModelError::Io(format!("{}: {e}", p.display())))?);
+            h.update(
+                std::fs::read(&p).map_err(|e| ModelError::Io(format!("{}: {e}", p.display())))?,
+            );
         }
         Ok(format!("sha256:{:x}", h.finalize()))
     }

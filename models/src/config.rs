@@ -26,15 +26,20 @@ impl EnvConfig {
     /// The configuration of a known family, chosen from the environment id.
     pub fn for_env(env_id: &str) -> Result<Self, ModelError> {
         let lower = env_id.to_ascii_lowercase();
-        let (t, penalty, max_len) = if ["hopper", "walker", "halfcheetah", "ant"].iter().any(|f| lower.contains(f)) {
+        let (t, penalty, max_len) = if ["hopper", "walker", "halfcheetah", "ant"]
+            .iter()
+            .any(|f| lower.contains(f))
+        {
             (2, Some(-1000.0), 1000)
         } else if lower.contains("hiv") {
             (2, None, 50)
         } else if lower.contains("currency") {
             (2, None, 20)
+        } else if lower.contains("pointmass") {
+            (2, None, 1000)
         } else {
             return Err(ModelError::Config(format!(
-                "env_id: no data configuration for {env_id:?} (known families: hopper, walker2d, halfcheetah, hiv, currency)"
+                "env_id: no data configuration for {env_id:?} (known families: hopper, walker2d, halfcheetah, hiv, currency, pointmass)"
             )));
         };
         Ok(Self {
@@ -53,7 +58,10 @@ impl EnvConfig {
             return bad("macro_len", "must be at least 1");
         }
         if self.tokens_per_window < 2 {
-            return bad("tokens_per_window", "must be at least 2 (a code and its outcome)");
+            return bad(
+                "tokens_per_window",
+                "must be at least 2 (a code and its outcome)",
+            );
         }
         if !(self.discount > 0.0 && self.discount <= 1.0) {
             return bad("discount", "must lie in (0, 1]");
@@ -119,7 +127,9 @@ impl ModelConfig {
         match name {
             "paper" => Ok(Self::paper()),
             "cpu" => Ok(Self::cpu()),
-            other => Err(ModelError::Config(format!("preset: unknown {other:?} (expected paper or cpu)"))),
+            other => Err(ModelError::Config(format!(
+                "preset: unknown {other:?} (expected paper or cpu)"
+            ))),
         }
     }
 
@@ -138,8 +148,11 @@ impl ModelConfig {
                 return bad(field, "must be at least 1".into());
             }
         }
-        if self.width % self.heads != 0 {
-            return bad("heads", format!("{} does not divide width {}", self.heads, self.width));
+        if !self.width.is_multiple_of(self.heads) {
+            return bad(
+                "heads",
+                format!("{} does not divide width {}", self.heads, self.width),
+            );
         }
         if !(0.0..1.0).contains(&self.dropout) {
             return bad("dropout", "must lie in [0, 1)".into());

@@ -44,11 +44,15 @@ impl RawDataset {
     pub fn validate(&self) -> Result<(), ModelError> {
         let n = self.len();
         if n == 0 {
-            return Err(ModelError::Dataset("rewards: the dataset has no steps".into()));
+            return Err(ModelError::Dataset(
+                "rewards: the dataset has no steps".into(),
+            ));
         }
         let expect = |key: &str, len: usize, want: usize| {
             if len != want {
-                Err(ModelError::Dataset(format!("{key}: length {len}, expected {want} (N = {n} steps)")))
+                Err(ModelError::Dataset(format!(
+                    "{key}: length {len}, expected {want} (N = {n} steps)"
+                )))
             } else {
                 Ok(())
             }
@@ -108,23 +112,27 @@ impl RawDataset {
     }
 
     pub fn read_hdf5(path: &Path, synthesize_timeouts_every: usize) -> Result<Self, ModelError> {
-        let file = hdf5::File::open(path)
-            .map_err(|e| ModelError::Dataset(format!("{}: cannot open as HDF5: {e}", path.display())))?;
+        let file = hdf5::File::open(path).map_err(|e| {
+            ModelError::Dataset(format!("{}: cannot open as HDF5: {e}", path.display()))
+        })?;
         let dataset = |key: &str| {
             file.dataset(key)
                 .map_err(|_| ModelError::Dataset(format!("{key}: missing from {}", path.display())))
         };
-        let floats = |key: &str, want_rank: &[usize]| -> Result<(Vec<f32>, Vec<usize>), ModelError> {
-            let ds = dataset(key)?;
-            let shape = ds.shape();
-            if !want_rank.contains(&shape.len()) {
-                return Err(ModelError::Dataset(format!("{key}: shape {shape:?} has the wrong rank")));
-            }
-            let values = ds
-                .read_raw::<f32>()
-                .map_err(|e| ModelError::Dataset(format!("{key}: cannot read as numbers: {e}")))?;
-            Ok((values, shape))
-        };
+        let floats =
+            |key: &str, want_rank: &[usize]| -> Result<(Vec<f32>, Vec<usize>), ModelError> {
+                let ds = dataset(key)?;
+                let shape = ds.shape();
+                if !want_rank.contains(&shape.len()) {
+                    return Err(ModelError::Dataset(format!(
+                        "{key}: shape {shape:?} has the wrong rank"
+                    )));
+                }
+                let values = ds.read_raw::<f32>().map_err(|e| {
+                    ModelError::Dataset(format!("{key}: cannot read as numbers: {e}"))
+                })?;
+                Ok((values, shape))
+            };
         let flags = |key: &str| -> Result<Vec<bool>, ModelError> {
             let ds = dataset(key)?;
             let is_bool = matches!(
@@ -147,7 +155,9 @@ impl RawDataset {
         // Rewards and flags may be stored as [N] or [N, 1].
         let (rewards, rew_shape) = floats("rewards", &[1, 2])?;
         if rew_shape.len() == 2 && rew_shape[1] != 1 {
-            return Err(ModelError::Dataset(format!("rewards: shape {rew_shape:?}, expected [N] or [N, 1]")));
+            return Err(ModelError::Dataset(format!(
+                "rewards: shape {rew_shape:?}, expected [N] or [N, 1]"
+            )));
         }
         let n = obs_shape[0];
         let terminals = flags("terminals")?;
@@ -156,7 +166,12 @@ impl RawDataset {
         } else {
             Self::synthesize_timeouts(&terminals, synthesize_timeouts_every)
         };
-        for (key, len) in [("actions", act_shape[0]), ("rewards", rewards.len()), ("terminals", terminals.len()), ("timeouts", timeouts.len())] {
+        for (key, len) in [
+            ("actions", act_shape[0]),
+            ("rewards", rewards.len()),
+            ("terminals", terminals.len()),
+            ("timeouts", timeouts.len()),
+        ] {
             if len != n {
                 return Err(ModelError::Dataset(format!(
                     "{key}: {len} steps but observations has {n} (inconsistent lengths)"
@@ -171,7 +186,15 @@ impl RawDataset {
                 )));
             }
         }
-        let data = Self { obs_dim: obs_shape[1], act_dim: act_shape[1], observations, actions, rewards, terminals, timeouts };
+        let data = Self {
+            obs_dim: obs_shape[1],
+            act_dim: act_shape[1],
+            observations,
+            actions,
+            rewards,
+            terminals,
+            timeouts,
+        };
         data.validate()?;
         Ok(data)
     }
@@ -179,7 +202,8 @@ impl RawDataset {
     /// Writes the D4RL layout (used by tests and by `lmap-train synth`).
     pub fn write_hdf5(&self, path: &Path) -> Result<(), ModelError> {
         self.validate()?;
-        let err = |e: hdf5::Error| ModelError::Dataset(format!("{}: cannot write: {e}", path.display()));
+        let err =
+            |e: hdf5::Error| ModelError::Dataset(format!("{}: cannot write: {e}", path.display()));
         let file = hdf5::File::create(path).map_err(err)?;
         let n = self.len();
         let write2 = |key: &str, values: &[f32], width: usize| -> Result<(), ModelError> {
@@ -197,20 +221,34 @@ impl RawDataset {
             let o = self.obs_dim;
             for i in t.clone() {
                 let src = if i + 1 < t.end { i + 1 } else { i };
-                next[i * o..(i + 1) * o].copy_from_slice(&self.observations[src * o..(src + 1) * o]);
+                next[i * o..(i + 1) * o]
+                    .copy_from_slice(&self.observations[src * o..(src + 1) * o]);
             }
         }
         write2("next_observations", &next, self.obs_dim)?;
-        file.new_dataset::<f32>().shape([n]).create("rewards").and_then(|d| d.write_raw(&self.rewards)).map_err(err)?;
-        file.new_dataset::<bool>().shape([n]).create("terminals").and_then(|d| d.write_raw(&self.terminals)).map_err(err)?;
-        file.new_dataset::<bool>().shape([n]).create("timeouts").and_then(|d| d.write_raw(&self.timeouts)).map_err(err)?;
+        file.new_dataset::<f32>()
+            .shape([n])
+            .create("rewards")
+            .and_then(|d| d.write_raw(&self.rewards))
+            .map_err(err)?;
+        file.new_dataset::<bool>()
+            .shape([n])
+            .create("terminals")
+            .and_then(|d| d.write_raw(&self.terminals))
+            .map_err(err)?;
+        file.new_dataset::<bool>()
+            .shape([n])
+            .create("timeouts")
+            .and_then(|d| d.write_raw(&self.timeouts))
+            .map_err(err)?;
         Ok(())
     }
 }
 
 /// SHA-256 of a file's bytes, recorded in checkpoint manifests as the dataset's identity.
 pub fn file_digest(path: &Path) -> Result<String, ModelError> {
-    let bytes = std::fs::read(path).map_err(|e| ModelError::Io(format!("{}: {e}", path.display())))?;
+    let bytes =
+        std::fs::read(path).map_err(|e| ModelError::Io(format!("{}: {e}", path.display())))?;
     Ok(format!("sha256:{:x}", Sha256::digest(&bytes)))
 }
 
@@ -229,7 +267,11 @@ pub struct Normalizer {
     pub return_std: f32,
 }
 
-fn mean_std(values: &[f32], width: usize, rows: impl Iterator<Item = usize> + Clone) -> (Vec<f32>, Vec<f32>) {
+fn mean_std(
+    values: &[f32],
+    width: usize,
+    rows: impl Iterator<Item = usize> + Clone,
+) -> (Vec<f32>, Vec<f32>) {
     let mut mean = vec![0f64; width];
     let mut count = 0usize;
     for r in rows.clone() {
@@ -247,7 +289,10 @@ fn mean_std(values: &[f32], width: usize, rows: impl Iterator<Item = usize> + Cl
             var[d] += x * x;
         }
     }
-    let std = var.iter().map(|v| ((v / count).sqrt() as f32) + STD_EPSILON).collect();
+    let std = var
+        .iter()
+        .map(|v| ((v / count).sqrt() as f32) + STD_EPSILON)
+        .collect();
     (mean.iter().map(|&m| m as f32).collect(), std)
 }
 
@@ -260,34 +305,56 @@ impl Normalizer {
             ("normalization.act_std", &self.act_std, act_dim),
         ] {
             if v.len() != want {
-                return Err(ModelError::Checkpoint(format!("{field}: length {}, expected {want}", v.len())));
+                return Err(ModelError::Checkpoint(format!(
+                    "{field}: length {}, expected {want}",
+                    v.len()
+                )));
             }
             if v.iter().any(|x| !x.is_finite()) {
-                return Err(ModelError::Checkpoint(format!("{field}: contains a non-finite value")));
+                return Err(ModelError::Checkpoint(format!(
+                    "{field}: contains a non-finite value"
+                )));
             }
         }
-        for (field, v) in [("normalization.obs_std", &self.obs_std), ("normalization.act_std", &self.act_std)] {
+        for (field, v) in [
+            ("normalization.obs_std", &self.obs_std),
+            ("normalization.act_std", &self.act_std),
+        ] {
             if v.iter().any(|&x| x <= 0.0) {
-                return Err(ModelError::Checkpoint(format!("{field}: every std must be positive")));
+                return Err(ModelError::Checkpoint(format!(
+                    "{field}: every std must be positive"
+                )));
             }
         }
-        if !self.return_mean.is_finite() || !(self.return_std.is_finite() && self.return_std > 0.0) {
-            return Err(ModelError::Checkpoint("normalization.return_std: must be finite and positive".into()));
+        if !(self.return_mean.is_finite() && self.return_std.is_finite() && self.return_std > 0.0) {
+            return Err(ModelError::Checkpoint(
+                "normalization.return_std: must be finite and positive".into(),
+            ));
         }
         Ok(())
     }
     pub fn normalize_obs(&self, obs: &[f32]) -> Vec<f32> {
         let o = self.obs_mean.len();
-        obs.iter().enumerate().map(|(i, &x)| (x - self.obs_mean[i % o]) / self.obs_std[i % o]).collect()
+        obs.iter()
+            .enumerate()
+            .map(|(i, &x)| (x - self.obs_mean[i % o]) / self.obs_std[i % o])
+            .collect()
     }
     pub fn denormalize_obs(&self, obs: &[f32]) -> Vec<f32> {
         let o = self.obs_mean.len();
-        obs.iter().enumerate().map(|(i, &x)| x * self.obs_std[i % o] + self.obs_mean[i % o]).collect()
+        obs.iter()
+            .enumerate()
+            .map(|(i, &x)| x * self.obs_std[i % o] + self.obs_mean[i % o])
+            .collect()
     }
     /// Actions laid out as repeated [act_dim] groups (a macro, or a batch of them).
     pub fn denormalize_actions(&self, actions: &[f32]) -> Vec<f32> {
         let a = self.act_mean.len();
-        actions.iter().enumerate().map(|(i, &x)| x * self.act_std[i % a] + self.act_mean[i % a]).collect()
+        actions
+            .iter()
+            .enumerate()
+            .map(|(i, &x)| x * self.act_std[i % a] + self.act_mean[i % a])
+            .collect()
     }
     pub fn denormalize_return(&self, r: f32) -> f32 {
         r * self.return_std + self.return_mean
@@ -355,7 +422,12 @@ impl TokenDataset {
             return_mean: ret_mean[0],
             return_std: ret_std[0],
         };
-        let shape = TokenShape { obs_dim: o, act_dim: a, macro_len: env.macro_len, tokens_per_window: env.tokens_per_window };
+        let shape = TokenShape {
+            obs_dim: o,
+            act_dim: a,
+            macro_len: env.macro_len,
+            tokens_per_window: env.tokens_per_window,
+        };
         let pad = env.tokens_per_window * env.macro_len;
         let width = 1 + o + a;
         let mut rows = Vec::with_capacity((data.len() + pad * trajectories.len()) * width);
@@ -377,7 +449,13 @@ impl TokenDataset {
             rows.extend(std::iter::repeat_n(0.0, pad * width));
             valid.extend(std::iter::repeat_n(false, pad));
         }
-        Ok(Self { shape, normalizer, rows, valid, starts })
+        Ok(Self {
+            shape,
+            normalizer,
+            rows,
+            valid,
+            starts,
+        })
     }
 
     /// Number of windows (one per real step).
@@ -410,7 +488,8 @@ impl TokenDataset {
             let row = &self.rows[b * width..(b + 1) * width];
             token[..1 + s.obs_dim].copy_from_slice(&row[..1 + s.obs_dim]);
             for j in 0..s.macro_len {
-                let dst = &mut token[1 + s.obs_dim + j * s.act_dim..1 + s.obs_dim + (j + 1) * s.act_dim];
+                let dst =
+                    &mut token[1 + s.obs_dim + j * s.act_dim..1 + s.obs_dim + (j + 1) * s.act_dim];
                 if self.valid[b + j] {
                     let r = (b + j) * width;
                     dst.copy_from_slice(&self.rows[r + 1 + s.obs_dim..r + width]);
@@ -428,7 +507,11 @@ impl TokenDataset {
         let mut tokens = vec![0f32; windows.len() * t * d];
         let mut terminal = vec![0f32; windows.len() * t];
         for (i, &w) in windows.iter().enumerate() {
-            self.window_into(w, &mut tokens[i * t * d..(i + 1) * t * d], &mut terminal[i * t..(i + 1) * t]);
+            self.window_into(
+                w,
+                &mut tokens[i * t * d..(i + 1) * t * d],
+                &mut terminal[i * t..(i + 1) * t],
+            );
         }
         (tokens, terminal)
     }

@@ -25,14 +25,22 @@ pub struct Decoded {
     pub p_term: Vec<f32>,
 }
 
+/// Rows per forward pass. Larger batches are split: past a few hundred rows the activations
+/// leave the caches and the per-row cost rises (see the models benchmark).
+pub const DEFAULT_CHUNK_ROWS: usize = 256;
+
 /// A checkpoint ready to serve: weights frozen, one device.
 pub struct InferenceModel {
     pub checkpoint: Checkpoint,
     device: Device,
+    /// Rows per forward pass (see [`DEFAULT_CHUNK_ROWS`]).
+    pub chunk_rows: usize,
 }
 
 fn to_vec(t: &Tensor) -> Result<Vec<f32>, ModelError> {
-    Ok(Vec::<f32>::try_from(t.to_kind(Kind::Float).contiguous().view([-1]))?)
+    Ok(Vec::<f32>::try_from(
+        t.to_kind(Kind::Float).contiguous().view([-1]),
+    )?)
 }
 
 impl InferenceModel {
@@ -40,7 +48,11 @@ impl InferenceModel {
         checkpoint.vqvae_vs.freeze();
         checkpoint.prior_vs.freeze();
         let device = checkpoint.vqvae_vs.device();
-        Self { checkpoint, device }
+        Self {
+            checkpoint,
+            device,
+            chunk_rows: DEFAULT_CHUNK_ROWS,
+        }
     }
 
     pub fn obs_dim(&self) -> usize {
@@ -52,40 +64,83 @@ impl InferenceModel {
 
     fn states(&self, states: &[f32]) -> Result<(Tensor, i64), ModelError> {
         let o = self.obs_dim();
-        if states.is_empty() || states.len() % o != 0 {
-            return Err(ModelError::Input(format!("states: length {} is not a positive multiple of obs_dim {o}", states.len())));
+        if states.is_empty() || !states.len().is_multiple_of(o) {
+            return Err(ModelError::Input(format!(
+                "states: length {} is not a positive multiple of obs_dim {o}",
+                states.len()
+            )));
         }
         let n = (states.len() / o) as i64;
-        Ok((Tensor::from_slice(states).view([n, o as i64]).to_device(self.device), n))
+        Ok((
+            Tensor::from_slice(states)
+                .view([n, o as i64])
+                .to_device(self.device),
+            n,
+        ))
     }
 
     fn codes(&self, field: &str, codes: &[u32], n: i64) -> Result<Tensor, ModelError> {
         if codes.len() as i64 != n {
-            return Err(ModelError::Input(format!("{field}: {} entries for {n} states", codes.len())));
+            return Err(ModelError::Input(format!(
+                "{field}: {} entries for {n} states",
+                codes.len()
+            )));
         }
         let k = self.codebook_size() as u32;
         if let Some(c) = codes.iter().find(|&&c| c >= k) {
-            return Err(ModelError::Input(format!("{field}: code {c} is outside the codebook of {k}")));
+            return Err(ModelError::Input(format!(
+                "{field}: code {c} is outside the codebook of {k}"
+            )));
         }
         let v: Vec<i64> = codes.iter().map(|&c| c as i64).collect();
         Ok(Tensor::from_slice(&v).view([n, 1]).to_device(self.device))
     }
 
+    /// Runs `f` on row chunks of `[n, ..]` inputs and concatenates the outputs along rows.
+    fn chunked(&self, n: i64, f: impl Fn(i64, i64) -> Tensor) -> Tensor {
+        let step = self.chunk_rows.max(1) as i64;
+        if n <= step {
+            return tch::no_grad(|| f(0, n));
+        }
+        let parts: Vec<Tensor> = (0..n)
+            .step_by(step as usize)
+            .map(|s| tch::no_grad(|| f(s, step.min(n - s))))
+            .collect();
+        Tensor::cat(&parts, 0)
+    }
+
     /// p(z | s): states [n, obs_dim] → [n, K].
     pub fn code_probs(&self, states: &[f32]) -> Result<Vec<f32>, ModelError> {
-        let (s, _) = self.states(states)?;
-        tch::no_grad(|| to_vec(&self.checkpoint.prior.logits(None, &s, false).select(1, 0).softmax(-1, Kind::Float)))
+        let (s, n) = self.states(states)?;
+        let prior = &self.checkpoint.prior;
+        to_vec(&self.chunked(n, |a, len| {
+            prior
+                .logits(None, &s.narrow(0, a, len), false)
+                .select(1, 0)
+                .softmax(-1, Kind::Float)
+        }))
     }
 
     /// p(z' | z, s): states [n, obs_dim], codes [n] → [n, K].
     pub fn outcome_probs(&self, states: &[f32], codes: &[u32]) -> Result<Vec<f32>, ModelError> {
         let (s, n) = self.states(states)?;
         let z = self.codes("codes", codes, n)?;
-        tch::no_grad(|| to_vec(&self.checkpoint.prior.logits(Some(&z), &s, false).select(1, 1).softmax(-1, Kind::Float)))
+        let prior = &self.checkpoint.prior;
+        to_vec(&self.chunked(n, |a, len| {
+            prior
+                .logits(Some(&z.narrow(0, a, len)), &s.narrow(0, a, len), false)
+                .select(1, 1)
+                .softmax(-1, Kind::Float)
+        }))
     }
 
     /// Decodes (s, z) or (s, z, z') rows.
-    pub fn decode(&self, states: &[f32], codes: &[u32], outcomes: Option<&[u32]>) -> Result<Decoded, ModelError> {
+    pub fn decode(
+        &self,
+        states: &[f32],
+        codes: &[u32],
+        outcomes: Option<&[u32]>,
+    ) -> Result<Decoded, ModelError> {
         let (s, n) = self.states(states)?;
         let mut z = self.codes("codes", codes, n)?;
         if let Some(out) = outcomes {
@@ -93,7 +148,10 @@ impl InferenceModel {
         }
         let shape = self.checkpoint.manifest.shape;
         let (o, m) = (shape.obs_dim as i64, shape.macro_dim() as i64);
-        let out = tch::no_grad(|| self.checkpoint.vqvae.decode_codes(&s, &z));
+        let vqvae = &self.checkpoint.vqvae;
+        let out = self.chunked(n, |a, len| {
+            vqvae.decode_codes(&s.narrow(0, a, len), &z.narrow(0, a, len))
+        });
         let norm = &self.checkpoint.manifest.normalization;
         let token0 = out.select(1, 0);
         let mut decoded = Decoded {

@@ -25,10 +25,23 @@ impl Prior {
         Self {
             config: config.clone(),
             shape,
-            tok_emb: path.var("tok_emb", &[k as i64, e as i64], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
+            tok_emb: path.var(
+                "tok_emb",
+                &[k as i64, e as i64],
+                nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            ),
             pos_emb: positions(path.clone(), shape.tokens_per_window, e),
             state_emb: linear(path / "state_emb", shape.obs_dim, e, true),
-            blocks: Stack::new(path / "blocks", config.prior_layers, e, config.heads, config.dropout),
+            blocks: Stack::new(
+                path / "blocks",
+                config.prior_layers,
+                e,
+                config.heads,
+                config.dropout,
+            ),
             ln: layer_norm(path / "ln", e),
             head: linear(path / "head", e, k, false),
         }
@@ -42,7 +55,10 @@ impl Prior {
         let start = Tensor::zeros([b, 1, e], (Kind::Float, state.device()));
         let seq = match codes {
             Some(c) if c.size()[1] > 0 => {
-                let emb = self.tok_emb.index_select(0, &c.reshape([-1])).reshape([b, c.size()[1], e]);
+                let emb =
+                    self.tok_emb
+                        .index_select(0, &c.reshape([-1]))
+                        .reshape([b, c.size()[1], e]);
                 Tensor::cat(&[start, emb], 1)
             }
             _ => start,
@@ -50,7 +66,8 @@ impl Prior {
         let t = seq.size()[1];
         let h = (seq + self.pos_emb.narrow(0, 0, t) + self.state_emb.forward(state).unsqueeze(1))
             .dropout(self.config.dropout, train);
-        self.head.forward(&self.ln.forward(&self.blocks.forward(&h, train)))
+        self.head
+            .forward(&self.ln.forward(&self.blocks.forward(&h, train)))
     }
 
     /// Cross-entropy of the codes [B, T] of training windows given their start states [B, O].
@@ -58,6 +75,8 @@ impl Prior {
         let t = codes.size()[1];
         let logits = self.logits(Some(&codes.narrow(1, 0, t - 1)), state, train);
         let k = self.config.codebook_size as i64;
-        logits.reshape([-1, k]).cross_entropy_for_logits(&codes.reshape([-1]))
+        logits
+            .reshape([-1, k])
+            .cross_entropy_for_logits(&codes.reshape([-1]))
     }
 }

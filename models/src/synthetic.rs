@@ -27,14 +27,24 @@ pub fn point_mass(steps: usize, episode_len: usize, seed: u64) -> RawDataset {
         terminals: Vec::with_capacity(steps),
         timeouts: Vec::with_capacity(steps),
     };
-    let reset = |rng: &mut ChaCha8Rng| [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), 0.0, 0.0];
+    let reset = |rng: &mut ChaCha8Rng| {
+        [
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            0.0,
+            0.0,
+        ]
+    };
     let mut state: [f32; 4] = reset(&mut rng);
     let mut t = 0;
     let mut dir = 0;
     while d.rewards.len() < steps {
         if t % 3 == 0 {
             // Prefer the direction that points back to the origin the most.
-            let scores: Vec<f32> = DIRECTIONS.iter().map(|u| -(u[0] * state[0] + u[1] * state[1]) * 2.0).collect();
+            let scores: Vec<f32> = DIRECTIONS
+                .iter()
+                .map(|u| -(u[0] * state[0] + u[1] * state[1]) * 2.0)
+                .collect();
             let weights: Vec<f32> = scores.iter().map(|s| s.exp()).collect();
             let total: f32 = weights.iter().sum();
             let mut pick = rng.random_range(0.0..total);

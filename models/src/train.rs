@@ -11,8 +11,8 @@ use rand_chacha::ChaCha8Rng;
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::checkpoint::{
-    load_tensors, new_prior, new_vqvae, read_manifest, save_tensors, write_manifest, Manifest, TrainingRecord, PRIOR_FILE,
-    TRAIN_STATE_DIR, VQVAE_FILE,
+    load_tensors, new_prior, new_vqvae, read_manifest, save_tensors, write_manifest, Manifest,
+    TrainingRecord, PRIOR_FILE, TRAIN_STATE_DIR, VQVAE_FILE,
 };
 use crate::dataset::TokenDataset;
 use crate::ModelError;
@@ -65,13 +65,27 @@ pub struct AdamW {
 
 impl AdamW {
     pub fn new(vs: &nn::VarStore) -> Self {
-        let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
+        let mut vars: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| t.requires_grad())
+            .collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let decay = vars.iter().map(|(n, t)| n.ends_with(".weight") && t.dim() == 2).collect();
+        let decay = vars
+            .iter()
+            .map(|(n, t)| n.ends_with(".weight") && t.dim() == 2)
+            .collect();
         let m = vars.iter().map(|(_, t)| t.zeros_like()).collect();
         let v = vars.iter().map(|(_, t)| t.zeros_like()).collect();
         let (names, params) = vars.into_iter().unzip();
-        Self { names, params, decay, m, v, step: 0 }
+        Self {
+            names,
+            params,
+            decay,
+            m,
+            v,
+            step: 0,
+        }
     }
 
     pub fn zero_grad(&mut self) {
@@ -88,19 +102,25 @@ impl AdamW {
                 .iter()
                 .filter(|g| g.defined())
                 .map(|g| g.square().sum(Kind::Float))
-                .fold(Tensor::zeros([], (Kind::Float, Device::Cpu)), |a, b| a + b.to_device(Device::Cpu))
+                .fold(Tensor::zeros([], (Kind::Float, Device::Cpu)), |a, b| {
+                    a + b.to_device(Device::Cpu)
+                })
                 .sqrt()
                 .double_value(&[]);
-            let scale = if norm > cfg.grad_clip { cfg.grad_clip / (norm + 1e-6) } else { 1.0 };
+            let scale = if norm > cfg.grad_clip {
+                cfg.grad_clip / (norm + 1e-6)
+            } else {
+                1.0
+            };
             self.step += 1;
             let t = self.step as f64;
             let (b1, b2) = (cfg.beta1, cfg.beta2);
             let (c1, c2) = (1.0 - b1.powf(t), 1.0 - b2.powf(t));
-            for i in 0..self.params.len() {
-                if !grads[i].defined() {
+            for (i, grad) in grads.iter().enumerate() {
+                if !grad.defined() {
                     continue;
                 }
-                let g = &grads[i] * scale;
+                let g = grad * scale;
                 let m = &self.m[i] * b1 + &g * (1.0 - b1);
                 let v = &self.v[i] * b2 + g.square() * (1.0 - b2);
                 self.m[i].copy_(&m);
@@ -123,24 +143,35 @@ impl AdamW {
             named.push((format!("v.{n}"), self.v[i].to_device(Device::Cpu)));
         }
         named.push(("step".into(), Tensor::from_slice(&[self.step as i64])));
-        Tensor::write_safetensors(&named, path).map_err(|e| ModelError::Io(format!("{}: {e}", path.display())))
+        Tensor::write_safetensors(&named, path)
+            .map_err(|e| ModelError::Io(format!("{}: {e}", path.display())))
     }
 
     pub fn load(&mut self, path: &Path) -> Result<(), ModelError> {
         let loaded: BTreeMap<String, Tensor> = Tensor::read_safetensors(path)
-            .map_err(|e| ModelError::Checkpoint(format!("{}: unreadable optimizer state: {e}", path.display())))?
+            .map_err(|e| {
+                ModelError::Checkpoint(format!(
+                    "{}: unreadable optimizer state: {e}",
+                    path.display()
+                ))
+            })?
             .into_iter()
             .collect();
         for (i, n) in self.names.iter().enumerate() {
             for (prefix, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
                 let key = format!("{prefix}.{n}");
-                let t = loaded
-                    .get(&key)
-                    .ok_or_else(|| ModelError::Checkpoint(format!("{}: optimizer state lacks {key}", path.display())))?;
+                let t = loaded.get(&key).ok_or_else(|| {
+                    ModelError::Checkpoint(format!(
+                        "{}: optimizer state lacks {key}",
+                        path.display()
+                    ))
+                })?;
                 tch::no_grad(|| slot.copy_(t));
             }
         }
-        let step = loaded.get("step").ok_or_else(|| ModelError::Checkpoint("optimizer state lacks step".into()))?;
+        let step = loaded
+            .get("step")
+            .ok_or_else(|| ModelError::Checkpoint("optimizer state lacks step".into()))?;
         self.step = step.int64_value(&[0]) as u64;
         Ok(())
     }
@@ -159,8 +190,10 @@ fn progress_bar(cfg: &TrainConfig, start: u64, what: &str) -> ProgressBar {
     }
     let bar = ProgressBar::new(cfg.steps);
     bar.set_style(
-        ProgressStyle::with_template(&format!("{what} {{bar:30}} {{pos}}/{{len}} {{elapsed_precise}}<{{eta_precise}} {{msg}}"))
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        ProgressStyle::with_template(&format!(
+            "{what} {{bar:30}} {{pos}}/{{len}} {{elapsed_precise}}<{{eta_precise}} {{msg}}"
+        ))
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_position(start);
     bar
@@ -168,10 +201,16 @@ fn progress_bar(cfg: &TrainConfig, start: u64, what: &str) -> ProgressBar {
 
 /// Codebook usage of a batch of codes: (perplexity, number of distinct codes).
 pub fn code_usage(codes: &Tensor, k: i64) -> (f64, i64) {
-    let counts = codes.reshape([-1]).bincount::<Tensor>(None, k).to_kind(Kind::Float);
+    let counts = codes
+        .reshape([-1])
+        .bincount::<Tensor>(None, k)
+        .to_kind(Kind::Float);
     let p = &counts / counts.sum(Kind::Float);
     let entropy = -(&p * (&p + 1e-12).log()).sum(Kind::Float).double_value(&[]);
-    (entropy.exp(), counts.gt(0.0).sum(Kind::Int64).int64_value(&[]))
+    (
+        entropy.exp(),
+        counts.gt(0.0).sum(Kind::Int64).int64_value(&[]),
+    )
 }
 
 fn batch_tensors(data: &TokenDataset, idx: &[usize], device: Device) -> (Tensor, Tensor) {
@@ -179,13 +218,22 @@ fn batch_tensors(data: &TokenDataset, idx: &[usize], device: Device) -> (Tensor,
     let (tokens, terminal) = data.batch(idx);
     let b = idx.len() as i64;
     (
-        Tensor::from_slice(&tokens).view([b, s.tokens_per_window as i64, s.token_dim() as i64]).to_device(device),
-        Tensor::from_slice(&terminal).view([b, s.tokens_per_window as i64]).to_device(device),
+        Tensor::from_slice(&tokens)
+            .view([b, s.tokens_per_window as i64, s.token_dim() as i64])
+            .to_device(device),
+        Tensor::from_slice(&terminal)
+            .view([b, s.tokens_per_window as i64])
+            .to_device(device),
     )
 }
 
 /// Mean VQ-VAE losses (eval mode, no codebook update) over a fixed set of windows.
-pub fn eval_vqvae(model: &mut crate::vqvae::VqVae, data: &TokenDataset, windows: &[usize], loss: &crate::vqvae::VqLossConfig) -> BTreeMap<String, f64> {
+pub fn eval_vqvae(
+    model: &mut crate::vqvae::VqVae,
+    data: &TokenDataset,
+    windows: &[usize],
+    loss: &crate::vqvae::VqLossConfig,
+) -> BTreeMap<String, f64> {
     let device = model.codebook.embedding.device();
     let mut sums: BTreeMap<String, f64> = BTreeMap::new();
     let chunks: Vec<&[usize]> = windows.chunks(1024).collect();
@@ -193,7 +241,12 @@ pub fn eval_vqvae(model: &mut crate::vqvae::VqVae, data: &TokenDataset, windows:
         let (tokens, terminal) = batch_tensors(data, chunk, device);
         let l = tch::no_grad(|| model.losses(&tokens, &terminal, loss, false));
         let w = chunk.len() as f64 / windows.len() as f64;
-        for (k, v) in [("total", &l.total), ("reconstruction", &l.reconstruction), ("alignment", &l.alignment), ("commitment", &l.commitment)] {
+        for (k, v) in [
+            ("total", &l.total),
+            ("reconstruction", &l.reconstruction),
+            ("alignment", &l.alignment),
+            ("commitment", &l.commitment),
+        ] {
             *sums.entry(k.into()).or_default() += v.double_value(&[]) * w;
         }
     }
@@ -227,7 +280,8 @@ pub fn train_vqvae(
             manifest = existing;
         }
     }
-    std::fs::create_dir_all(dir.join(TRAIN_STATE_DIR)).map_err(|e| ModelError::Io(e.to_string()))?;
+    std::fs::create_dir_all(dir.join(TRAIN_STATE_DIR))
+        .map_err(|e| ModelError::Io(e.to_string()))?;
     let start = opt.step;
     let bar = progress_bar(cfg, start, "vqvae");
     let began = Instant::now();
@@ -247,7 +301,12 @@ pub fn train_vqvae(
         let done = step + 1;
         if done % 50 == 0 || done == cfg.steps {
             let (perplexity, used) = code_usage(&l.codes, k);
-            let dead = model.codebook.ema_count.lt(manifest.loss.dead_code_threshold * 10.0).sum(Kind::Int64).int64_value(&[]);
+            let dead = model
+                .codebook
+                .ema_count
+                .lt(manifest.loss.dead_code_threshold * 10.0)
+                .sum(Kind::Int64)
+                .int64_value(&[]);
             let rate = (done - start) as f64 * tokens_per_step / began.elapsed().as_secs_f64();
             last = [
                 ("total", l.total.double_value(&[])),
@@ -282,7 +341,8 @@ pub fn train_vqvae(
                 batch_size: cfg.batch_size,
                 learning_rate: cfg.learning_rate,
                 final_losses: last.clone(),
-                tokens_per_second: (done - start) as f64 * tokens_per_step / began.elapsed().as_secs_f64(),
+                tokens_per_second: (done - start) as f64 * tokens_per_step
+                    / began.elapsed().as_secs_f64(),
                 wall_seconds: began.elapsed().as_secs_f64(),
             });
             save_tensors(&vs, &dir.join(VQVAE_FILE))?;
@@ -311,17 +371,29 @@ pub fn encode_windows(model: &crate::vqvae::VqVae, data: &TokenDataset) -> (Tens
 /// Cross-entropy (nats) of the empirical code marginal: what a prior that ignores the state and
 /// the previous code would score. The trained prior must beat it.
 pub fn marginal_cross_entropy(codes: &Tensor, k: i64) -> f64 {
-    let counts = codes.reshape([-1]).bincount::<Tensor>(None, k).to_kind(Kind::Float);
+    let counts = codes
+        .reshape([-1])
+        .bincount::<Tensor>(None, k)
+        .to_kind(Kind::Float);
     let p = &counts / counts.sum(Kind::Float);
     -(&p * (&p + 1e-12).log()).sum(Kind::Float).double_value(&[])
 }
 
 /// Trains (or resumes) the prior of the checkpoint in `dir`, whose VQ-VAE must be trained.
-pub fn train_prior(data: &TokenDataset, dataset_name: &str, dataset_digest: &str, cfg: &TrainConfig, dir: &Path) -> Result<Manifest, ModelError> {
+pub fn train_prior(
+    data: &TokenDataset,
+    dataset_name: &str,
+    dataset_digest: &str,
+    cfg: &TrainConfig,
+    dir: &Path,
+) -> Result<Manifest, ModelError> {
     let device = Device::Cpu;
     let mut manifest = read_manifest(dir)?;
     if manifest.vqvae.is_none() {
-        return Err(ModelError::Checkpoint(format!("{}: train the VQ-VAE first (no vqvae record)", dir.display())));
+        return Err(ModelError::Checkpoint(format!(
+            "{}: train the VQ-VAE first (no vqvae record)",
+            dir.display()
+        )));
     }
     if manifest.shape != data.shape {
         return Err(ModelError::Dataset(format!(
@@ -342,7 +414,8 @@ pub fn train_prior(data: &TokenDataset, dataset_name: &str, dataset_digest: &str
         load_tensors(&mut vs, &dir.join(PRIOR_FILE))?;
         opt.load(&state_path)?;
     }
-    std::fs::create_dir_all(dir.join(TRAIN_STATE_DIR)).map_err(|e| ModelError::Io(e.to_string()))?;
+    std::fs::create_dir_all(dir.join(TRAIN_STATE_DIR))
+        .map_err(|e| ModelError::Io(e.to_string()))?;
     let start = opt.step;
     let bar = progress_bar(cfg, start, "prior");
     let began = Instant::now();
@@ -351,9 +424,16 @@ pub fn train_prior(data: &TokenDataset, dataset_name: &str, dataset_digest: &str
     let mut last: BTreeMap<String, f64> = BTreeMap::new();
     for step in start..cfg.steps {
         tch::manual_seed((cfg.seed ^ step.wrapping_mul(0x2545_F491_4F6C_DD1D)) as i64);
-        let idx: Vec<i64> = batch_indices(cfg.seed, step, cfg.batch_size, n).into_iter().map(|i| i as i64).collect();
+        let idx: Vec<i64> = batch_indices(cfg.seed, step, cfg.batch_size, n)
+            .into_iter()
+            .map(|i| i as i64)
+            .collect();
         let idx = Tensor::from_slice(&idx);
-        let loss = prior.loss(&codes.index_select(0, &idx), &states.index_select(0, &idx), true);
+        let loss = prior.loss(
+            &codes.index_select(0, &idx),
+            &states.index_select(0, &idx),
+            true,
+        );
         opt.zero_grad();
         loss.backward();
         opt.clip_and_step(cfg);
@@ -361,8 +441,15 @@ pub fn train_prior(data: &TokenDataset, dataset_name: &str, dataset_digest: &str
         if done % 50 == 0 || done == cfg.steps {
             let ce = loss.double_value(&[]);
             let rate = (done - start) as f64 * tokens_per_step / began.elapsed().as_secs_f64();
-            last = [("cross_entropy".to_string(), ce), ("marginal_cross_entropy".to_string(), marginal)].into_iter().collect();
-            bar.set_message(format!("ce {ce:.4} (code marginal {marginal:.4}) | {rate:.0} tok/s"));
+            last = [
+                ("cross_entropy".to_string(), ce),
+                ("marginal_cross_entropy".to_string(), marginal),
+            ]
+            .into_iter()
+            .collect();
+            bar.set_message(format!(
+                "ce {ce:.4} (code marginal {marginal:.4}) | {rate:.0} tok/s"
+            ));
         }
         bar.set_position(done);
         if done % cfg.checkpoint_every == 0 || done == cfg.steps {
@@ -374,7 +461,8 @@ pub fn train_prior(data: &TokenDataset, dataset_name: &str, dataset_digest: &str
                 batch_size: cfg.batch_size,
                 learning_rate: cfg.learning_rate,
                 final_losses: last.clone(),
-                tokens_per_second: (done - start) as f64 * tokens_per_step / began.elapsed().as_secs_f64(),
+                tokens_per_second: (done - start) as f64 * tokens_per_step
+                    / began.elapsed().as_secs_f64(),
                 wall_seconds: began.elapsed().as_secs_f64(),
             });
             save_tensors(&vs, &dir.join(PRIOR_FILE))?;
@@ -394,7 +482,13 @@ pub fn eval_prior(prior: &crate::prior::Prior, codes: &Tensor, states: &Tensor) 
         let mut start = 0;
         while start < n {
             let len = (n - start).min(4096);
-            let l = prior.loss(&codes.narrow(0, start, len), &states.narrow(0, start, len), false).double_value(&[]);
+            let l = prior
+                .loss(
+                    &codes.narrow(0, start, len),
+                    &states.narrow(0, start, len),
+                    false,
+                )
+                .double_value(&[]);
             total += l * len as f64;
             start += len;
         }

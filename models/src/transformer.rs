@@ -6,8 +6,15 @@ use tch::Tensor;
 /// Linear layers start at N(0, 0.02) with zero bias, as in the official models.
 pub fn linear(path: nn::Path, input: usize, output: usize, bias: bool) -> nn::Linear {
     let cfg = nn::LinearConfig {
-        ws_init: nn::Init::Randn { mean: 0.0, stdev: 0.02 },
-        bs_init: if bias { Some(nn::Init::Const(0.0)) } else { None },
+        ws_init: nn::Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        },
+        bs_init: if bias {
+            Some(nn::Init::Const(0.0))
+        } else {
+            None
+        },
         bias,
     };
     nn::linear(path, input as i64, output as i64, cfg)
@@ -53,10 +60,15 @@ impl Block {
         let size = x.size();
         let (b, t, e) = (size[0], size[1], size[2]);
         let h = self.ln1.forward(x);
-        let qkv = self.qkv.forward(&h).view([b, t, 3, self.heads, e / self.heads]).permute([2, 0, 3, 1, 4]);
+        let qkv = self
+            .qkv
+            .forward(&h)
+            .view([b, t, 3, self.heads, e / self.heads])
+            .permute([2, 0, 3, 1, 4]);
         let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
         let p = if train { self.dropout } else { 0.0 };
-        let att = Tensor::scaled_dot_product_attention::<Tensor>(&q, &k, &v, None, p, true, None, false);
+        let att =
+            Tensor::scaled_dot_product_attention::<Tensor>(&q, &k, &v, None, p, true, None, false);
         let att = att.transpose(1, 2).contiguous().view([b, t, e]);
         let x = x + self.proj.forward(&att).dropout(self.dropout, train);
         let h = self.fc.forward(&self.ln2.forward(&x)).gelu("none");
@@ -72,10 +84,16 @@ pub struct Stack {
 
 impl Stack {
     pub fn new(path: nn::Path, layers: usize, width: usize, heads: usize, dropout: f64) -> Self {
-        Self { blocks: (0..layers).map(|i| Block::new(&path / i, width, heads, dropout)).collect() }
+        Self {
+            blocks: (0..layers)
+                .map(|i| Block::new(&path / i, width, heads, dropout))
+                .collect(),
+        }
     }
     pub fn forward(&self, x: &Tensor, train: bool) -> Tensor {
-        self.blocks.iter().fold(x.shallow_clone(), |h, b| b.forward(&h, train))
+        self.blocks
+            .iter()
+            .fold(x.shallow_clone(), |h, b| b.forward(&h, train))
     }
 }
 

@@ -4,7 +4,7 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use crate::config::{ModelConfig, TokenShape};
-use crate::transformer::{linear, layer_norm, positions, Stack};
+use crate::transformer::{layer_norm, linear, positions, Stack};
 
 /// Which norm the alignment term ‖ze(x_mask) − ze(x)‖ uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -68,11 +68,16 @@ impl Codebook {
         tch::no_grad(|| {
             // U(-1/K, 1/K), as the official codebook starts.
             let bound = 1.0 / k as f64;
-            let init = Tensor::rand(dims, (Kind::Float, embedding.device())) * (2.0 * bound) - bound;
-            let _ = embedding.shallow_clone().copy_(&init);
-            let _ = ema_w.shallow_clone().copy_(&init);
+            let init =
+                Tensor::rand(dims, (Kind::Float, embedding.device())) * (2.0 * bound) - bound;
+            embedding.shallow_clone().copy_(&init);
+            ema_w.shallow_clone().copy_(&init);
         });
-        Self { embedding, ema_count, ema_w }
+        Self {
+            embedding,
+            ema_count,
+            ema_w,
+        }
     }
 
     pub fn size(&self) -> i64 {
@@ -83,9 +88,15 @@ impl Codebook {
     pub fn nearest(&self, ze: &Tensor) -> Tensor {
         let c = self.embedding.size()[1];
         let flat = ze.reshape([-1, c]);
-        let dist: Tensor = flat.pow_tensor_scalar(2).sum_dim_intlist(1, true, Kind::Float)
+        let dist: Tensor = flat
+            .pow_tensor_scalar(2)
+            .sum_dim_intlist(1, true, Kind::Float)
             - flat.matmul(&self.embedding.tr()) * 2.0
-            + self.embedding.pow_tensor_scalar(2).sum_dim_intlist(1, false, Kind::Float).unsqueeze(0);
+            + self
+                .embedding
+                .pow_tensor_scalar(2)
+                .sum_dim_intlist(1, false, Kind::Float)
+                .unsqueeze(0);
         let mut shape = ze.size();
         shape.pop();
         dist.argmin(1, false).reshape(shape)
@@ -95,7 +106,9 @@ impl Codebook {
     pub fn lookup(&self, idx: &Tensor) -> Tensor {
         let mut shape = idx.size();
         shape.push(self.embedding.size()[1]);
-        self.embedding.index_select(0, &idx.reshape([-1])).reshape(shape)
+        self.embedding
+            .index_select(0, &idx.reshape([-1]))
+            .reshape(shape)
     }
 
     /// One EMA step toward the assigned encoder outputs `ze` ([M, code_dim], with indices
@@ -111,10 +124,13 @@ impl Codebook {
             let onehot = idx.one_hot(k).to_kind(Kind::Float); // [M, K]
             let counts = onehot.sum_dim_intlist(0, false, Kind::Float);
             let sums = onehot.tr().matmul(ze);
-            self.ema_count.copy_(&(&self.ema_count * d + counts * (1.0 - d)));
+            self.ema_count
+                .copy_(&(&self.ema_count * d + counts * (1.0 - d)));
             self.ema_w.copy_(&(&self.ema_w * d + sums * (1.0 - d)));
             let total = self.ema_count.sum(Kind::Float);
-            let smoothed = (&self.ema_count + cfg.ema_epsilon) / (&total + k as f64 * cfg.ema_epsilon) * &total;
+            let smoothed = (&self.ema_count + cfg.ema_epsilon)
+                / (&total + k as f64 * cfg.ema_epsilon)
+                * &total;
             self.embedding.copy_(&(&self.ema_w / smoothed.unsqueeze(1)));
 
             let dead = self.ema_count.lt(cfg.dead_code_threshold);
@@ -172,12 +188,29 @@ impl VqVae {
             config: config.clone(),
             embed: linear(path / "encoder" / "embed", shape.input_dim(), e, true),
             enc_pos: positions(path / "encoder", t, e),
-            encoder: Stack::new(path / "encoder" / "blocks", config.encoder_layers, e, config.heads, config.dropout),
+            encoder: Stack::new(
+                path / "encoder" / "blocks",
+                config.encoder_layers,
+                e,
+                config.heads,
+                config.dropout,
+            ),
             cast: linear(path / "encoder" / "cast", e, config.code_dim, true),
             codebook: Codebook::new(path / "codebook", config.codebook_size, config.code_dim),
-            mix: linear(path / "decoder" / "mix", shape.obs_dim + config.code_dim, e, true),
+            mix: linear(
+                path / "decoder" / "mix",
+                shape.obs_dim + config.code_dim,
+                e,
+                true,
+            ),
             dec_pos: positions(path / "decoder", t, e),
-            decoder: Stack::new(path / "decoder" / "blocks", config.decoder_layers, e, config.heads, config.dropout),
+            decoder: Stack::new(
+                path / "decoder" / "blocks",
+                config.decoder_layers,
+                e,
+                config.heads,
+                config.dropout,
+            ),
             ln: layer_norm(path / "decoder" / "ln", e),
             predict: linear(path / "decoder" / "predict", e, shape.output_dim(), true),
         }
@@ -198,7 +231,8 @@ impl VqVae {
     /// Encoder: [B, T, input_dim] → ze [B, T, code_dim] (causal: ze_t depends on tokens ≤ t).
     pub fn encode(&self, input: &Tensor, train: bool) -> Tensor {
         let t = input.size()[1];
-        let h = (self.embed.forward(input) + self.enc_pos.narrow(0, 0, t)).dropout(self.config.dropout, train);
+        let h = (self.embed.forward(input) + self.enc_pos.narrow(0, 0, t))
+            .dropout(self.config.dropout, train);
         self.cast.forward(&self.encoder.forward(&h, train))
     }
 
@@ -216,8 +250,13 @@ impl VqVae {
         let t = zq.size()[1];
         let o = self.shape.obs_dim as i64;
         let s = state.unsqueeze(1).expand([-1, t, -1], false);
-        let h = self.mix.forward(&Tensor::cat(&[s.shallow_clone(), zq.shallow_clone()], -1)) + self.dec_pos.narrow(0, 0, t);
-        let out = self.predict.forward(&self.ln.forward(&self.decoder.forward(&h, train)));
+        let h = self
+            .mix
+            .forward(&Tensor::cat(&[s.shallow_clone(), zq.shallow_clone()], -1))
+            + self.dec_pos.narrow(0, 0, t);
+        let out = self
+            .predict
+            .forward(&self.ln.forward(&self.decoder.forward(&h, train)));
         let d = self.shape.token_dim() as i64;
         let ret = out.narrow(-1, 0, 1);
         let states = out.narrow(-1, 1, o) + s;
@@ -233,7 +272,13 @@ impl VqVae {
 
     /// One training forward pass: all loss terms, and (when `train`) one EMA codebook update.
     /// tokens [B, T, token_dim] (normalized), terminal [B, T] (1 on padding tokens).
-    pub fn losses(&mut self, tokens: &Tensor, terminal: &Tensor, cfg: &VqLossConfig, train: bool) -> VqLosses {
+    pub fn losses(
+        &mut self,
+        tokens: &Tensor,
+        terminal: &Tensor,
+        cfg: &VqLossConfig,
+        train: bool,
+    ) -> VqLosses {
         let s = self.shape;
         let (o, a, d) = (s.obs_dim as i64, s.act_dim as i64, s.token_dim() as i64);
         let ze_full = self.encode(&Self::input(tokens, terminal), train);
@@ -243,7 +288,11 @@ impl VqVae {
         let zq_st = &ze_mask + (&zq - &ze_mask).detach();
         let restarted = if train {
             let c = self.config.code_dim as i64;
-            self.codebook.ema_update(&ze_full.detach().reshape([-1, c]), &codes.reshape([-1]), cfg)
+            self.codebook.ema_update(
+                &ze_full.detach().reshape([-1, c]),
+                &codes.reshape([-1]),
+                cfg,
+            )
         } else {
             0
         };
@@ -255,15 +304,33 @@ impl VqVae {
         let p_term = out.narrow(-1, d, 1).squeeze_dim(-1);
 
         let weights = Tensor::cat(
-            &[Tensor::ones([1 + o], (Kind::Float, tokens.device())), Tensor::full([d - 1 - o], cfg.action_weight, (Kind::Float, tokens.device()))],
+            &[
+                Tensor::ones([1 + o], (Kind::Float, tokens.device())),
+                Tensor::full(
+                    [d - 1 - o],
+                    cfg.action_weight,
+                    (Kind::Float, tokens.device()),
+                ),
+            ],
             0,
         );
         let live: Tensor = (terminal.ones_like() - terminal).unsqueeze(-1);
         let reconstruction = ((&pred - tokens).square() * &weights * &live).mean(Kind::Float);
-        let terminal_loss = p_term.clamp(1e-6, 1.0 - 1e-6).binary_cross_entropy::<Tensor>(terminal, None, tch::Reduction::Mean);
-        let returns = pred.select(-1, 0).mean_dim(1, false, Kind::Float).mse_loss(&tokens.select(-1, 0).mean_dim(1, false, Kind::Float), tch::Reduction::Mean);
-        let next_state = pred.select(1, 1).narrow(-1, 1, o).mse_loss(&tokens.select(1, 1).narrow(-1, 1, o), tch::Reduction::Mean);
-        let first_action = pred.select(1, 0).narrow(-1, 1 + o, a).mse_loss(&tokens.select(1, 0).narrow(-1, 1 + o, a), tch::Reduction::Mean);
+        let terminal_loss = p_term
+            .clamp(1e-6, 1.0 - 1e-6)
+            .binary_cross_entropy::<Tensor>(terminal, None, tch::Reduction::Mean);
+        let returns = pred.select(-1, 0).mean_dim(1, false, Kind::Float).mse_loss(
+            &tokens.select(-1, 0).mean_dim(1, false, Kind::Float),
+            tch::Reduction::Mean,
+        );
+        let next_state = pred
+            .select(1, 1)
+            .narrow(-1, 1, o)
+            .mse_loss(&tokens.select(1, 1).narrow(-1, 1, o), tch::Reduction::Mean);
+        let first_action = pred.select(1, 0).narrow(-1, 1 + o, a).mse_loss(
+            &tokens.select(1, 0).narrow(-1, 1 + o, a),
+            tch::Reduction::Mean,
+        );
         let alignment = match cfg.alignment {
             Alignment::L2 => ze_mask.mse_loss(&ze_full, tch::Reduction::Mean),
             Alignment::L1 => ze_mask.l1_loss(&ze_full, tch::Reduction::Mean),

@@ -4,7 +4,9 @@ mod common;
 
 use std::path::Path;
 
-use lmap_models::checkpoint::{new_prior, new_vqvae, save_tensors, write_manifest, PRIOR_FILE, VQVAE_FILE};
+use lmap_models::checkpoint::{
+    new_prior, new_vqvae, save_tensors, write_manifest, PRIOR_FILE, VQVAE_FILE,
+};
 use lmap_models::dataset::{RawDataset, TokenDataset};
 use lmap_models::synthetic::point_mass;
 use lmap_models::vqvae::VqLossConfig;
@@ -14,7 +16,13 @@ use tch::Device;
 fn write_untrained_checkpoint(dir: &Path) -> Manifest {
     let raw = point_mass(500, 60, 1);
     let data = TokenDataset::new(&raw, &common::point_mass_env()).unwrap();
-    let mut m = Manifest::new(common::point_mass_env(), data.shape, common::tiny_model(), VqLossConfig::default(), data.normalizer.clone());
+    let mut m = Manifest::new(
+        common::point_mass_env(),
+        data.shape,
+        common::tiny_model(),
+        VqLossConfig::default(),
+        data.normalizer.clone(),
+    );
     let record = lmap_models::checkpoint::TrainingRecord {
         dataset: "x".into(),
         dataset_digest: "sha256:x".into(),
@@ -54,8 +62,14 @@ fn a_manifest_that_disagrees_with_the_tensors_names_the_tensor() {
     m.model.width = 48;
     write_manifest(dir.path(), &m).unwrap();
     let err = load_err(dir.path());
-    assert!(err.contains("vqvae.safetensors") && err.contains("shape"), "{err}");
-    assert!(err.contains("decoder") || err.contains("encoder") || err.contains("codebook"), "{err}");
+    assert!(
+        err.contains("vqvae.safetensors") && err.contains("shape"),
+        "{err}"
+    );
+    assert!(
+        err.contains("decoder") || err.contains("encoder") || err.contains("codebook"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -76,7 +90,10 @@ fn a_truncated_weight_file_is_reported_by_name() {
     let bytes = std::fs::read(&path).unwrap();
     std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
     let err = load_err(dir.path());
-    assert!(err.contains("prior.safetensors") && err.contains("truncated"), "{err}");
+    assert!(
+        err.contains("prior.safetensors") && err.contains("truncated"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -84,7 +101,8 @@ fn a_missing_manifest_field_is_named() {
     let dir = tempfile::tempdir().unwrap();
     write_untrained_checkpoint(dir.path());
     let path = dir.path().join("manifest.json");
-    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     v.as_object_mut().unwrap().remove("normalization");
     std::fs::write(&path, v.to_string()).unwrap();
     let err = load_err(dir.path());
@@ -140,10 +158,18 @@ fn an_hdf5_file_with_inconsistent_lengths_names_the_key() {
     let path = dir.path().join("d.hdf5");
     write_raw_hdf5(&path, |f| {
         f.unlink("terminals").unwrap();
-        f.new_dataset::<bool>().shape([150]).create("terminals").unwrap().write_raw(&[false; 150]).unwrap();
+        f.new_dataset::<bool>()
+            .shape([150])
+            .create("terminals")
+            .unwrap()
+            .write_raw(&[false; 150])
+            .unwrap();
     });
     let err = read_err(&path);
-    assert!(err.contains("terminals") && err.contains("inconsistent"), "{err}");
+    assert!(
+        err.contains("terminals") && err.contains("inconsistent"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -155,7 +181,12 @@ fn missing_time_outs_are_synthesized() {
         f.unlink("terminals").unwrap();
         let mut terminals = [false; 200];
         terminals[119] = true;
-        f.new_dataset::<bool>().shape([200]).create("terminals").unwrap().write_raw(&terminals).unwrap();
+        f.new_dataset::<bool>()
+            .shape([200])
+            .create("terminals")
+            .unwrap()
+            .write_raw(&terminals)
+            .unwrap();
     });
     let d = RawDataset::read_hdf5(&path, 50).unwrap();
     let at: Vec<usize> = (0..d.len()).filter(|&i| d.timeouts[i]).collect();

@@ -5,13 +5,20 @@ mod common;
 use lmap_models::config::TokenShape;
 use lmap_models::dataset::TokenDataset;
 use lmap_models::synthetic::point_mass;
-use lmap_models::train::{encode_windows, eval_prior, eval_vqvae, train_prior, train_vqvae, TrainConfig};
+use lmap_models::train::{
+    encode_windows, eval_prior, eval_vqvae, train_prior, train_vqvae, TrainConfig,
+};
 use lmap_models::vqvae::{VqLossConfig, VqVae};
 use lmap_models::{Checkpoint, Manifest};
 use tch::{nn, Device, Kind, Tensor};
 
 fn shape() -> TokenShape {
-    TokenShape { obs_dim: 4, act_dim: 2, macro_len: 3, tokens_per_window: 2 }
+    TokenShape {
+        obs_dim: 4,
+        act_dim: 2,
+        macro_len: 3,
+        tokens_per_window: 2,
+    }
 }
 
 #[test]
@@ -24,12 +31,16 @@ fn the_code_of_a_token_does_not_change_when_only_its_return_changes() {
     let terminal = Tensor::zeros([64, 2], (Kind::Float, Device::Cpu));
     let before = model.codes(&tokens, &terminal);
     let changed = tokens.copy();
-    let _ = changed.narrow(2, 0, 1).copy_(&(Tensor::randn([64, 2, 1], (Kind::Float, Device::Cpu)) * 10.0));
+    changed
+        .narrow(2, 0, 1)
+        .copy_(&(Tensor::randn([64, 2, 1], (Kind::Float, Device::Cpu)) * 10.0));
     let after = model.codes(&changed, &terminal);
     assert!(before.equal(&after));
     // ... while changing a state does change some codes (the test can fail).
     let moved = tokens.copy();
-    let _ = moved.narrow(2, 1, 4).copy_(&(Tensor::randn([64, 2, 4], (Kind::Float, Device::Cpu)) * 10.0));
+    moved
+        .narrow(2, 1, 4)
+        .copy_(&(Tensor::randn([64, 2, 4], (Kind::Float, Device::Cpu)) * 10.0));
     assert!(!before.equal(&model.codes(&moved, &terminal)));
 }
 
@@ -42,19 +53,29 @@ fn one_ema_update_on_a_tiny_codebook_matches_the_formula() {
     let mut model = VqVae::new(&vs.root(), shape(), &cfg);
     let cb = &mut model.codebook;
     tch::no_grad(|| {
-        cb.embedding.copy_(&Tensor::from_slice(&[0.0f32, 0.0, 1.0, 1.0, 5.0, 5.0]).view([3, 2]));
+        cb.embedding
+            .copy_(&Tensor::from_slice(&[0.0f32, 0.0, 1.0, 1.0, 5.0, 5.0]).view([3, 2]));
         cb.ema_w.copy_(&cb.embedding);
         cb.ema_count.copy_(&Tensor::from_slice(&[1.0f32, 1.0, 1.0]));
     });
     // Two vectors assigned to code 0, one to code 2, none to code 1.
     let ze = Tensor::from_slice(&[0.2f32, 0.0, 0.4, 0.2, 6.0, 4.0]).view([3, 2]);
     let idx = Tensor::from_slice(&[0i64, 0, 2]);
-    let loss = VqLossConfig { ema_decay: 0.9, ema_epsilon: 0.1, dead_code_threshold: 0.0, ..Default::default() };
+    let loss = VqLossConfig {
+        ema_decay: 0.9,
+        ema_epsilon: 0.1,
+        dead_code_threshold: 0.0,
+        ..Default::default()
+    };
     let restarted = cb.ema_update(&ze, &idx, &loss);
     assert_eq!(restarted, 0);
 
     let d = 0.9f64;
-    let counts = [d * 1.0 + (1.0 - d) * 2.0, d * 1.0, d * 1.0 + (1.0 - d) * 1.0];
+    let counts = [
+        d * 1.0 + (1.0 - d) * 2.0,
+        d * 1.0,
+        d * 1.0 + (1.0 - d) * 1.0,
+    ];
     let w = [
         [d * 0.0 + (1.0 - d) * 0.6, d * 0.0 + (1.0 - d) * 0.2],
         [d * 1.0, d * 1.0],
@@ -68,7 +89,11 @@ fn one_ema_update_on_a_tiny_codebook_matches_the_formula() {
         let smoothed = (counts[k] + 0.1) / (total + 3.0 * 0.1) * total;
         for j in 0..2 {
             let want = w[k][j] / smoothed;
-            assert!((got_emb[k * 2 + j] as f64 - want).abs() < 1e-5, "code {k} dim {j}: {} vs {want}", got_emb[k * 2 + j]);
+            assert!(
+                (got_emb[k * 2 + j] as f64 - want).abs() < 1e-5,
+                "code {k} dim {j}: {} vs {want}",
+                got_emb[k * 2 + j]
+            );
         }
     }
 }
@@ -86,7 +111,10 @@ fn a_dead_code_restarts_at_an_encoder_output() {
     });
     let ze = Tensor::from_slice(&[3.0f32, 4.0, 3.0, 4.0]).view([2, 2]);
     let idx = Tensor::from_slice(&[0i64, 0]);
-    let loss = VqLossConfig { dead_code_threshold: 1e-3, ..Default::default() };
+    let loss = VqLossConfig {
+        dead_code_threshold: 1e-3,
+        ..Default::default()
+    };
     assert_eq!(cb.ema_update(&ze, &idx, &loss), 1);
     let row: Vec<f32> = Vec::try_from(cb.embedding.get(1)).unwrap();
     assert_eq!(row, vec![3.0, 4.0]);
@@ -98,10 +126,27 @@ fn train_tiny(dir: &std::path::Path, vq_steps: u64, prior_steps: u64) -> (TokenD
     let raw = point_mass(6_000, 60, 7);
     let env = common::point_mass_env();
     let data = TokenDataset::new(&raw, &env).unwrap();
-    let manifest = Manifest::new(env, data.shape, common::tiny_model(), VqLossConfig::default(), data.normalizer.clone());
-    let cfg = TrainConfig { steps: vq_steps, batch_size: 128, learning_rate: 1e-3, seed: 3, checkpoint_every: 100, progress: false, ..Default::default() };
+    let manifest = Manifest::new(
+        env,
+        data.shape,
+        common::tiny_model(),
+        VqLossConfig::default(),
+        data.normalizer.clone(),
+    );
+    let cfg = TrainConfig {
+        steps: vq_steps,
+        batch_size: 128,
+        learning_rate: 1e-3,
+        seed: 3,
+        checkpoint_every: 100,
+        progress: false,
+        ..Default::default()
+    };
     train_vqvae(&data, "point-mass", "sha256:test", manifest, &cfg, dir).unwrap();
-    let cfg = TrainConfig { steps: prior_steps, ..cfg };
+    let cfg = TrainConfig {
+        steps: prior_steps,
+        ..cfg
+    };
     let manifest = train_prior(&data, "point-mass", "sha256:test", &cfg, dir).unwrap();
     (data, manifest)
 }
@@ -113,7 +158,13 @@ fn training_reduces_reconstruction_fivefold_and_the_prior_beats_the_code_margina
     let raw = point_mass(6_000, 60, 7);
     let env = common::point_mass_env();
     let data = TokenDataset::new(&raw, &env).unwrap();
-    let manifest = Manifest::new(env, data.shape, common::tiny_model(), VqLossConfig::default(), data.normalizer.clone());
+    let manifest = Manifest::new(
+        env,
+        data.shape,
+        common::tiny_model(),
+        VqLossConfig::default(),
+        data.normalizer.clone(),
+    );
     let eval: Vec<usize> = (0..data.len()).step_by(7).collect();
     let (_, mut fresh) = lmap_models::checkpoint::new_vqvae(&manifest, Device::Cpu);
     let before = eval_vqvae(&mut fresh, &data, &eval, &manifest.loss)["reconstruction"];
@@ -122,12 +173,19 @@ fn training_reduces_reconstruction_fivefold_and_the_prior_beats_the_code_margina
     let ckpt = Checkpoint::load(dir.path(), Device::Cpu).unwrap();
     let mut vq = ckpt.vqvae;
     let after = eval_vqvae(&mut vq, &data, &eval, &manifest.loss)["reconstruction"];
-    assert!(after * 5.0 < before, "reconstruction {before:.4} → {after:.4}: less than 5× lower after 600 steps");
+    assert!(
+        after * 5.0 < before,
+        "reconstruction {before:.4} → {after:.4}: less than 5× lower after 600 steps"
+    );
 
     let (codes, states) = encode_windows(&vq, &data);
     let ce = eval_prior(&ckpt.prior, &codes, &states);
-    let marginal = lmap_models::train::marginal_cross_entropy(&codes, manifest.model.codebook_size as i64);
-    assert!(ce < marginal - 0.1, "prior cross-entropy {ce:.4} vs code marginal {marginal:.4}");
+    let marginal =
+        lmap_models::train::marginal_cross_entropy(&codes, manifest.model.codebook_size as i64);
+    assert!(
+        ce < marginal - 0.1,
+        "prior cross-entropy {ce:.4} vs code marginal {marginal:.4}"
+    );
     let record = manifest.prior.unwrap();
     assert_eq!(record.steps, 400);
     assert!(record.final_losses.contains_key("cross_entropy"));
@@ -142,7 +200,10 @@ fn a_checkpoint_round_trips_bit_exactly_and_training_resumes_where_it_stopped() 
     ckpt.save(copy.path()).unwrap();
     let again = Checkpoint::load(copy.path(), Device::Cpu).unwrap();
     assert_eq!(again.manifest, manifest);
-    for (a, b) in [(&ckpt.vqvae_vs, &again.vqvae_vs), (&ckpt.prior_vs, &again.prior_vs)] {
+    for (a, b) in [
+        (&ckpt.vqvae_vs, &again.vqvae_vs),
+        (&ckpt.prior_vs, &again.prior_vs),
+    ] {
         let (va, vb) = (a.variables(), b.variables());
         assert_eq!(va.len(), vb.len());
         for (name, t) in va {
@@ -153,8 +214,24 @@ fn a_checkpoint_round_trips_bit_exactly_and_training_resumes_where_it_stopped() 
     // Resuming to 150 steps continues from step 100 (the record's step count moves on).
     let raw = point_mass(6_000, 60, 7);
     let data = TokenDataset::new(&raw, &common::point_mass_env()).unwrap();
-    let cfg = TrainConfig { steps: 150, batch_size: 128, learning_rate: 1e-3, seed: 3, checkpoint_every: 100, progress: false, ..Default::default() };
-    let resumed = train_vqvae(&data, "point-mass", "sha256:test", manifest.clone(), &cfg, dir.path()).unwrap();
+    let cfg = TrainConfig {
+        steps: 150,
+        batch_size: 128,
+        learning_rate: 1e-3,
+        seed: 3,
+        checkpoint_every: 100,
+        progress: false,
+        ..Default::default()
+    };
+    let resumed = train_vqvae(
+        &data,
+        "point-mass",
+        "sha256:test",
+        manifest.clone(),
+        &cfg,
+        dir.path(),
+    )
+    .unwrap();
     assert_eq!(resumed.vqvae.unwrap().steps, 150);
 }
 
@@ -162,11 +239,14 @@ fn a_checkpoint_round_trips_bit_exactly_and_training_resumes_where_it_stopped() 
 fn the_inference_api_returns_distributions_and_raw_unit_macros_and_names_bad_inputs() {
     let dir = tempfile::tempdir().unwrap();
     let (data, manifest) = train_tiny(dir.path(), 50, 50);
-    let model = lmap_models::InferenceModel::new(Checkpoint::load(dir.path(), Device::Cpu).unwrap());
+    let model =
+        lmap_models::InferenceModel::new(Checkpoint::load(dir.path(), Device::Cpu).unwrap());
     let k = manifest.model.codebook_size;
     let (tokens, _) = data.batch(&[0, 10, 20]);
     let d = data.shape.token_dim();
-    let states: Vec<f32> = (0..3).flat_map(|i| tokens[i * 2 * d + 1..i * 2 * d + 5].to_vec()).collect();
+    let states: Vec<f32> = (0..3)
+        .flat_map(|i| tokens[i * 2 * d + 1..i * 2 * d + 5].to_vec())
+        .collect();
 
     let p = model.code_probs(&states).unwrap();
     assert_eq!(p.len(), 3 * k);
@@ -177,7 +257,17 @@ fn the_inference_api_returns_distributions_and_raw_unit_macros_and_names_bad_inp
     assert_eq!(q.len(), 3 * k);
 
     let two = model.decode(&states, &[0, 1, 2], Some(&[3, 4, 5])).unwrap();
-    assert_eq!((two.r0.len(), two.s0.len(), two.macro0.len(), two.r1.len(), two.s1.len(), two.p_term.len()), (3, 12, 18, 3, 12, 3));
+    assert_eq!(
+        (
+            two.r0.len(),
+            two.s0.len(),
+            two.macro0.len(),
+            two.r1.len(),
+            two.s1.len(),
+            two.p_term.len()
+        ),
+        (3, 12, 18, 3, 12, 3)
+    );
     let one = model.decode(&states, &[0, 1, 2], None).unwrap();
     assert!(one.r1.is_empty() && one.s1.is_empty());
     // Token 0 depends only on (s, z): the same with or without an outcome (causal decoder).
@@ -190,10 +280,16 @@ fn the_inference_api_returns_distributions_and_raw_unit_macros_and_names_bad_inp
     let mean: f32 = two.macro0.iter().sum::<f32>() / two.macro0.len() as f32;
     assert!((mean - raw_mean).abs() < 1.0);
 
-    let err = model.decode(&states, &[0, 1], None).unwrap_err().to_string();
+    let err = model
+        .decode(&states, &[0, 1], None)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("codes"), "{err}");
     let err = model.code_probs(&states[..5]).unwrap_err().to_string();
     assert!(err.contains("states"), "{err}");
-    let err = model.outcome_probs(&states, &[0, 1, k as u32]).unwrap_err().to_string();
+    let err = model
+        .outcome_probs(&states, &[0, 1, k as u32])
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("codebook"), "{err}");
 }

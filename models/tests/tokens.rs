@@ -41,14 +41,20 @@ fn without_a_penalty_the_terminal_reward_is_kept() {
     let mut e = env();
     e.termination_penalty = None;
     let rtg = returns_to_go(&data(), &e);
-    assert_eq!(&rtg[..3], &[1.0 + 0.5 * (2.0 + 0.5 * 3.0), 2.0 + 0.5 * 3.0, 3.0]);
+    assert_eq!(
+        &rtg[..3],
+        &[1.0 + 0.5 * (2.0 + 0.5 * 3.0), 2.0 + 0.5 * 3.0, 3.0]
+    );
 }
 
 #[test]
 fn synthesized_time_outs_restart_after_every_boundary() {
     let terminals = [false, false, false, false, false, true, false, false, false];
     let t = RawDataset::synthesize_timeouts(&terminals, 2);
-    assert_eq!(t, vec![false, true, false, true, false, false, false, true, false]);
+    assert_eq!(
+        t,
+        vec![false, true, false, true, false, false, false, true, false]
+    );
 }
 
 #[test]
@@ -60,7 +66,8 @@ fn windows_are_tokens_of_return_state_and_macro_with_padding_past_the_end() {
     // Population statistics plus epsilon.
     let obs: Vec<f64> = d.observations.iter().map(|&x| x as f64).collect();
     let mean = obs.iter().sum::<f64>() / 7.0;
-    let std = (obs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 7.0).sqrt() as f32 + STD_EPSILON;
+    let std =
+        (obs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 7.0).sqrt() as f32 + STD_EPSILON;
     assert!((n.obs_mean[0] - mean as f32).abs() < 1e-5);
     assert!((n.obs_std[0] - std).abs() < 1e-5);
 
