@@ -8,12 +8,12 @@ Present:
 - ``lmap_client.collection`` and ``python -m lmap_client.collect``: behaviour-policy training (SAC),
   rollouts, replay buffers and the medium / medium-replay / medium-expert recipes;
 - ``lmap_client.scores``: D4RL normalised score, CVaR, mean ± standard error;
-- ``lmap_client.policy``: the numpy SAC actor.
-
-Not yet written (they need the server's gRPC proto, which does not exist yet): the planner client
-(generated stubs go to ``lmap_client/proto/``, git-ignored, and the client to ``lmap_client/client.py``)
-and the evaluation farm (``lmap_client/farm.py``) that runs episodes against the server and reports
-``scores.summarize`` numbers.
+- ``lmap_client.policy``: the numpy SAC actor;
+- ``lmap_client.client``: the planner client (sync ``PlannerClient``, asyncio ``AsyncPlannerClient``, episodes,
+  ActStream helpers), ``lmap_client.errors`` (typed errors), ``lmap_client.routing`` (consistent hashing);
+  the gRPC stubs are generated from ``proto/`` into ``lmap_client/proto/`` (git-ignored; ``lmap_client.stubs``);
+- ``lmap_client.farm`` and ``python -m lmap_client.evaluate``: the evaluation farm (lmap / random / actor
+  policies over worker processes or Ray; ``scores`` numbers, latency and iterations per decision).
 """
 
 from . import envs  # noqa: F401  (registers the lmap/ environments)

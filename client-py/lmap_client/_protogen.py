@@ -7,7 +7,8 @@ Nothing generated is committed: ``lmap_client/proto/`` is git-ignored. The stubs
   generated from (a sha256 stamp, ``proto/STAMP``), so editing ``proto/lmap/v1/planner.proto`` in a checkout
   takes effect on the next import without reinstalling.
 
-The source tree is ``$LMAP_PROTO_ROOT`` if set, else ``<repo>/proto`` next to ``client-py/``. An installed
+The source tree is ``$LMAP_PROTO_ROOT`` if set, else ``<repo>/proto`` next to ``client-py/`` (when the package
+is imported from a source checkout, i.e. ``client-py/pyproject.toml`` exists). An installed
 wheel has no such tree; it carries a copy of the .proto files in ``lmap_client/proto/src/`` and its stubs
 are used as they are. Generation takes a file lock and swaps files in atomically, so the spawned workers of
 the evaluation farm may all import at once.
@@ -37,7 +38,8 @@ def source_root() -> Path | None:
     """The proto tree to generate from: $LMAP_PROTO_ROOT, else the repository's proto/ (None if neither)."""
     env = os.environ.get("LMAP_PROTO_ROOT")
     candidates = [Path(env)] if env else []
-    candidates.append(PACKAGE_DIR.parent.parent / "proto")
+    if (PACKAGE_DIR.parent / "pyproject.toml").is_file():  # a source checkout: <repo>/client-py/lmap_client
+        candidates.append(PACKAGE_DIR.parent.parent / "proto")
     for c in candidates:
         if all((c / f).is_file() for f in PROTO_FILES):
             return c

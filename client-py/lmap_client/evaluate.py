@@ -10,7 +10,7 @@ Examples::
     python -m lmap_client.evaluate --env lmap/HopperModNoise-v0 --policy actor:runs/R/actors/step_00200000.npz
 
 Exit status: 0 when every episode finished, 1 when some failed (their errors are in episodes.csv), 2 on
-bad arguments.
+bad arguments or when the servers do not answer GetModelInfo.
 """
 
 from __future__ import annotations
@@ -94,7 +94,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e))
     if args.plots and not args.out:
         parser.error("--plots needs --out")
-    result = evaluate(cfg, ray_address=args.ray, progress=not args.no_progress)
+    from .errors import LmapError
+
+    try:
+        result = evaluate(cfg, ray_address=args.ray, progress=not args.no_progress)
+    except LmapError as e:  # e.g. no server answers GetModelInfo
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(format_summary(result.summary))
     if args.out:
         for path in write_outputs(result, args.out, plots=args.plots):
