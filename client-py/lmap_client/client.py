@@ -275,17 +275,24 @@ class PlannerClient(_Base):
     token: bearer token sent as ``authorization: Bearer <token>``; root_cert: PEM file of the CA to trust (turns
     TLS on); tls: force TLS on/off (``https://`` addresses turn it on); retry: ``RetryPolicy`` of the idempotent
     calls (``NO_RETRY`` to disable); timeout_s: deadline of the non-Act calls; Acts get their budget plus
-    act_timeout_slack_s.
+    act_timeout_slack_s. Thread-safe (channels are shared); not fork-safe: build one per process.
     """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._stub_lock = threading.Lock()
 
     def _stub(self, replica: str):
         stub = self._stubs.get(replica)
         if stub is None:
-            target, creds = self._credentials(replica)
-            ch = (grpc.secure_channel(target, creds, options=self._options) if creds
-                  else grpc.insecure_channel(target, options=self._options))
-            self._channels[replica] = ch
-            stub = self._stubs[replica] = pb_grpc.PlannerStub(ch)
+            with self._stub_lock:  # one channel per replica even when threads share the client
+                stub = self._stubs.get(replica)
+                if stub is None:
+                    target, creds = self._credentials(replica)
+                    ch = (grpc.secure_channel(target, creds, options=self._options) if creds
+                          else grpc.insecure_channel(target, options=self._options))
+                    self._channels[replica] = ch
+                    stub = self._stubs[replica] = pb_grpc.PlannerStub(ch)
         return stub
 
     def _call(self, replica: str, method: str, request, *, timeout: float | None, retry: bool,
@@ -376,7 +383,12 @@ class PlannerClient(_Base):
     def __getstate__(self):  # picklable (for farm workers): channels are rebuilt lazily
         state = self.__dict__.copy()
         state["_channels"], state["_stubs"] = {}, {}
+        del state["_stub_lock"]
         return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._stub_lock = threading.Lock()
 
 
 class Episode:
