@@ -256,6 +256,22 @@ impl Checkpoint {
         })
     }
 
+    /// Freshly initialized (untrained) networks for a manifest: for benchmarks, whose cost does not
+    /// depend on the weights.
+    pub fn untrained(manifest: Manifest, device: Device) -> Result<Self, ModelError> {
+        manifest.validate()?;
+        let (vqvae_vs, vqvae) = new_vqvae(&manifest, device);
+        let (prior_vs, prior) = new_prior(&manifest, device);
+        Ok(Self {
+            dir: PathBuf::new(),
+            manifest,
+            vqvae_vs,
+            vqvae,
+            prior_vs,
+            prior,
+        })
+    }
+
     pub fn save(&self, dir: &Path) -> Result<(), ModelError> {
         write_manifest(dir, &self.manifest)?;
         save_tensors(&self.vqvae_vs, &dir.join(VQVAE_FILE))?;
