@@ -53,6 +53,9 @@ pub struct Manifest {
     /// Free text: where the data came from, what the model is for.
     #[serde(default)]
     pub notes: String,
+    /// Precision the server runs this checkpoint at unless told otherwise.
+    #[serde(default)]
+    pub precision: crate::inference::Precision,
 }
 
 impl Manifest {
@@ -74,6 +77,7 @@ impl Manifest {
             vqvae: None,
             prior: None,
             notes: String::new(),
+            precision: Default::default(),
         }
     }
 

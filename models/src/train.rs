@@ -184,8 +184,9 @@ fn batch_indices(seed: u64, step: u64, batch: usize, n: usize) -> Vec<usize> {
     (0..batch).map(|_| rng.random_range(0..n)).collect()
 }
 
+/// A progress bar on a terminal; elsewhere (a log file) [`log_line`] prints plain lines instead.
 fn progress_bar(cfg: &TrainConfig, start: u64, what: &str) -> ProgressBar {
-    if !cfg.progress {
+    if !cfg.progress || !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
         return ProgressBar::hidden();
     }
     let bar = ProgressBar::new(cfg.steps);
@@ -197,6 +198,13 @@ fn progress_bar(cfg: &TrainConfig, start: u64, what: &str) -> ProgressBar {
     );
     bar.set_position(start);
     bar
+}
+
+/// Without a terminal, one plain progress line every `every` steps (for logs of background runs).
+fn log_line(cfg: &TrainConfig, bar: &ProgressBar, what: &str, step: u64, every: u64) {
+    if cfg.progress && bar.is_hidden() && (step % every == 0 || step == cfg.steps) {
+        eprintln!("{what} step {step}/{} {}", cfg.steps, bar.message());
+    }
 }
 
 /// Codebook usage of a batch of codes: (perplexity, number of distinct codes).
@@ -332,6 +340,7 @@ pub fn train_vqvae(
             ));
         }
         bar.set_position(done);
+        log_line(cfg, &bar, "vqvae", done, 250);
         if done % cfg.checkpoint_every == 0 || done == cfg.steps {
             manifest.vqvae = Some(TrainingRecord {
                 dataset: dataset_name.into(),
@@ -452,6 +461,7 @@ pub fn train_prior(
             ));
         }
         bar.set_position(done);
+        log_line(cfg, &bar, "prior", done, 250);
         if done % cfg.checkpoint_every == 0 || done == cfg.steps {
             manifest.prior = Some(TrainingRecord {
                 dataset: dataset_name.into(),

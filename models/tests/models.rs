@@ -293,3 +293,88 @@ fn the_inference_api_returns_distributions_and_raw_unit_macros_and_names_bad_inp
         .to_string();
     assert!(err.contains("codebook"), "{err}");
 }
+
+/// States with repeats, codes with repeats: what a search's batches look like.
+fn repeated_rows(o: usize, k: u32) -> (Vec<f32>, Vec<u32>, Vec<u32>) {
+    let mut states = Vec::new();
+    let mut codes = Vec::new();
+    let mut outcomes = Vec::new();
+    for i in 0..300usize {
+        let s = i % 7;
+        states.extend((0..o).map(|d| ((s * 31 + d * 7) % 11) as f32 / 5.0 - 1.0));
+        codes.push(((i / 3) % 5) as u32 % k);
+        outcomes.push(((i * 13) % 4) as u32 % k);
+    }
+    (states, codes, outcomes)
+}
+
+#[test]
+fn shared_prefixes_and_merged_duplicates_compute_the_same_values_with_fewer_tokens() {
+    use lmap_models::inference::{InferenceOptions, Precision};
+    let dir = tempfile::tempdir().unwrap();
+    train_tiny(dir.path(), 30, 30);
+    let full = lmap_models::InferenceModel::with_options(
+        Checkpoint::load(dir.path(), Device::Cpu).unwrap(),
+        InferenceOptions::full_work(),
+    );
+    let fast = lmap_models::InferenceModel::with_options(
+        Checkpoint::load(dir.path(), Device::Cpu).unwrap(),
+        InferenceOptions::default(),
+    );
+    let bf16 = lmap_models::InferenceModel::with_options(
+        Checkpoint::load(dir.path(), Device::Cpu).unwrap(),
+        InferenceOptions {
+            precision: Precision::Bf16,
+            ..Default::default()
+        },
+    );
+    let (states, codes, outcomes) = repeated_rows(4, 16);
+    let close = |a: &[f32], b: &[f32], tol: f32, what: &str| {
+        assert_eq!(a.len(), b.len(), "{what}");
+        let worst = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst <= tol, "{what}: max difference {worst} > {tol}");
+    };
+    for (model, tol) in [(&fast, 1e-5), (&bf16, 0.1)] {
+        close(
+            &full.code_probs(&states).unwrap(),
+            &model.code_probs(&states).unwrap(),
+            tol,
+            "code_probs",
+        );
+        close(
+            &full.outcome_probs(&states, &codes).unwrap(),
+            &model.outcome_probs(&states, &codes).unwrap(),
+            tol,
+            "outcome_probs",
+        );
+        let (a, b) = (
+            full.decode(&states, &codes, Some(&outcomes)).unwrap(),
+            model.decode(&states, &codes, Some(&outcomes)).unwrap(),
+        );
+        for (x, y, what) in [
+            (&a.r0, &b.r0, "r0"),
+            (&a.s1, &b.s1, "s1"),
+            (&a.r1, &b.r1, "r1"),
+            (&a.macro0, &b.macro0, "macro0"),
+            (&a.p_term, &b.p_term, "p_term"),
+        ] {
+            close(x, y, tol * 5.0, what);
+        }
+    }
+    full.reset_counters();
+    fast.reset_counters();
+    for m in [&full, &fast] {
+        m.outcome_probs(&states, &codes).unwrap();
+        m.decode(&states, &codes, Some(&outcomes)).unwrap();
+    }
+    let (f, q) = (full.counters(), fast.counters());
+    assert_eq!(f.rows_requested, q.rows_requested);
+    // 300 rows: 7 distinct states, 7·5 distinct (s, z) prefixes, few distinct (s, z, z') rows.
+    assert_eq!(f.decoder_tokens, 600);
+    assert!(q.decoder_tokens * 3 < f.decoder_tokens, "{q:?} vs {f:?}");
+    assert!(q.prior_tokens * 4 < f.prior_tokens, "{q:?} vs {f:?}");
+}
