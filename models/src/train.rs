@@ -202,7 +202,7 @@ fn progress_bar(cfg: &TrainConfig, start: u64, what: &str) -> ProgressBar {
 
 /// Without a terminal, one plain progress line every `every` steps (for logs of background runs).
 fn log_line(cfg: &TrainConfig, bar: &ProgressBar, what: &str, step: u64, every: u64) {
-    if cfg.progress && bar.is_hidden() && (step % every == 0 || step == cfg.steps) {
+    if cfg.progress && bar.is_hidden() && (step.is_multiple_of(every) || step == cfg.steps) {
         eprintln!("{what} step {step}/{} {}", cfg.steps, bar.message());
     }
 }
