@@ -73,6 +73,10 @@ pub struct PlannerConfig {
     pub keep_ratio: f32,
     /// D: depth in macros; pre-construction builds D levels, selection stops at depth D−1.
     pub depth: u32,
+    /// Levels pre-constructed before the iterations; 0 means all D (the official behaviour).
+    /// Fewer leave the deeper levels to the search's batched online expansion, so that a time
+    /// budget buys the nodes the search actually visits first (budget-aware expansion).
+    pub prebuild_depth: u32,
     /// Progressive widening on/off (off: chance nodes only pick among known outcomes).
     pub widening: bool,
     /// α: widening exponent, in [0, 1].
@@ -116,6 +120,7 @@ impl Default for PlannerConfig {
             codes_per_state: 4,
             keep_ratio: 0.5,
             depth: 3,
+            prebuild_depth: 0,
             widening: true,
             widening_alpha: 0.1,
             widening_epsilon: 1.0,
@@ -236,6 +241,15 @@ impl PlannerConfig {
     }
 
     /// Codes kept at the root after pre-construction: max(1, ⌊λ·M⌋).
+    /// Levels pre-construction builds: `prebuild_depth`, or all D when it is 0 or larger.
+    pub fn prebuild_levels(&self) -> u32 {
+        if self.prebuild_depth == 0 {
+            self.depth
+        } else {
+            self.prebuild_depth.min(self.depth)
+        }
+    }
+
     pub fn root_keep(&self) -> u32 {
         keep_count(self.root_candidates, self.root_keep_ratio)
     }

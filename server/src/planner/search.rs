@@ -838,6 +838,8 @@ impl EpisodeSearch {
     ) -> Result<Flow, PlannerError> {
         let n_out = self.config.outcome_samples as usize;
         let depth = self.config.depth;
+        // Levels below `built` are left to the search's online expansion.
+        let built = self.config.prebuild_levels();
         let disc = self.disc();
         loop {
             if let Some(b) = batch.as_mut() {
@@ -869,7 +871,7 @@ impl EpisodeSearch {
                 }
                 batch = None;
                 level += 1;
-                if level >= depth {
+                if level >= built {
                     return self.start_search(depth);
                 }
                 frontier = self.next_frontier(&frontier);
@@ -887,7 +889,10 @@ impl EpisodeSearch {
                 .collect();
             if uncached.is_empty() {
                 level += 1;
-                if level >= depth || frontier.is_empty() {
+                if level >= built {
+                    return self.start_search(depth);
+                }
+                if frontier.is_empty() {
                     return self.start_search(level.min(depth));
                 }
                 frontier = self.next_frontier(&frontier);

@@ -1,0 +1,92 @@
+//! Budget-aware expansion: pre-construct fewer levels and let the search expand deeper nodes
+//! online, where its selections go.
+
+use lmap_server::planner::fake::{RandomWorld, WorldEvaluator};
+use lmap_server::planner::{decide, EpisodeSearch, ModelSpec, PlannerConfig};
+
+fn spec() -> ModelSpec {
+    ModelSpec {
+        obs_dim: 2,
+        act_dim: 1,
+        macro_len: 3,
+        codebook_size: 32,
+    }
+}
+
+fn decode_rows(
+    prebuild: u32,
+    depth: u32,
+    leaf_batch: u32,
+) -> (u64, lmap_server::planner::Decision) {
+    let mut ev = WorldEvaluator::new(RandomWorld::new(spec(), 5));
+    let config = PlannerConfig {
+        depth,
+        prebuild_depth: prebuild,
+        leaf_batch,
+        iterations: 60,
+        ..Default::default()
+    };
+    let mut search = EpisodeSearch::new(spec(), config, 1).unwrap();
+    let d = decide(&mut ev, &mut search, &[0.5, -0.25], None, None, 1).unwrap();
+    (d.stats.model_calls.decode_two.rows, d)
+}
+
+#[test]
+fn fewer_prebuilt_levels_expand_online_and_still_reach_full_depth() {
+    let (full_rows, full) = decode_rows(0, 4, 1);
+    let (lean_rows, lean) = decode_rows(1, 4, 1);
+    assert_eq!(
+        full.stats.online_expansions, 0,
+        "a full pre-construction leaves nothing to expand"
+    );
+    assert!(lean.stats.online_expansions > 10, "{:?}", lean.stats);
+    assert_eq!(
+        lean.stats.depth_built, 4,
+        "the search may still descend to depth D-1"
+    );
+    assert!(
+        lean_rows * 2 < full_rows,
+        "lean {lean_rows} vs full {full_rows} decode rows"
+    );
+    assert_eq!(lean.stats.iterations, 60);
+}
+
+#[test]
+fn online_expansion_rounds_batch_leaves() {
+    let (_, one) = decode_rows(1, 4, 1);
+    let (_, batched) = decode_rows(1, 4, 8);
+    let calls = |d: &lmap_server::planner::Decision| d.stats.model_calls.decode_two.calls;
+    assert!(
+        calls(&batched) * 3 < calls(&one),
+        "{} vs {} decode calls",
+        calls(&batched),
+        calls(&one)
+    );
+}
+
+#[test]
+fn prebuild_depth_zero_or_above_depth_means_all_levels() {
+    let a = PlannerConfig {
+        depth: 3,
+        prebuild_depth: 0,
+        ..Default::default()
+    };
+    let b = PlannerConfig {
+        depth: 3,
+        prebuild_depth: 7,
+        ..Default::default()
+    };
+    let c = PlannerConfig {
+        depth: 3,
+        prebuild_depth: 2,
+        ..Default::default()
+    };
+    assert_eq!(
+        (
+            a.prebuild_levels(),
+            b.prebuild_levels(),
+            c.prebuild_levels()
+        ),
+        (3, 3, 2)
+    );
+}
