@@ -1,0 +1,131 @@
+//! lmap-server: serves an L-MAP checkpoint over gRPC (`lmap.v1.Planner`, `grpc.health.v1`,
+//! reflection) with Prometheus metrics on a separate port. `lmap-server --help` lists every
+//! option; config = TOML file < `LMAP_*` environment < flags.
+
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Parser;
+use lmap_server::config::{Args, LogFormat, ServerConfig};
+use lmap_server::server::{self, Backend};
+use tracing_subscriber::EnvFilter;
+
+fn init_logging(cfg: &ServerConfig) {
+    let filter = EnvFilter::try_new(&cfg.log_level).unwrap_or_else(|_| EnvFilter::new("info"));
+    let b = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match cfg.log_format {
+        LogFormat::Json => b
+            .json()
+            .with_current_span(true)
+            .with_span_list(false)
+            .init(),
+        LogFormat::Pretty => b.init(),
+    }
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => tracing::info!(signal = "SIGINT", "signal received"),
+        _ = term => tracing::info!(signal = "SIGTERM", "signal received"),
+    }
+}
+
+async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
+    let dir = cfg.checkpoint.clone().context("checkpoint is required")?;
+    tracing::info!(config = ?cfg, "effective configuration");
+    let backend = Backend::from_checkpoint(&dir)?;
+    tracing::info!(
+        env_id = %backend.identity.env_id,
+        digest = %backend.identity.digest,
+        obs_dim = backend.spec.obs_dim,
+        act_dim = backend.spec.act_dim,
+        macro_len = backend.spec.macro_len,
+        codebook_size = backend.spec.codebook_size,
+        "checkpoint loaded"
+    );
+    if cfg.metrics {
+        let handle = lmap_server::metrics::install().context("installing the metrics recorder")?;
+        let l = lmap_server::metrics::bind(cfg.metrics_listen)
+            .await
+            .with_context(|| format!("binding metrics on {}", cfg.metrics_listen))?;
+        tracing::info!(addr = %l.local_addr()?, "metrics on http://{}/metrics", l.local_addr()?);
+        tokio::spawn(lmap_server::metrics::serve_metrics(l, handle));
+    }
+    let listener = tokio::net::TcpListener::bind(cfg.listen)
+        .await
+        .with_context(|| format!("binding gRPC on {}", cfg.listen))?;
+    tracing::info!(
+        addr = %listener.local_addr()?,
+        tls = cfg.tls.is_some(),
+        auth = cfg.auth_token.is_some(),
+        "gRPC listening"
+    );
+    let running = server::spawn_on(cfg, backend, listener).await?;
+    let state = running.ready().await;
+    tracing::info!(state = ?state, "planner thread");
+    shutdown_signal().await;
+    running.stop().await?;
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let cfg = match ServerConfig::load(&args) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("lmap-server: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    if args.print_config {
+        match toml::to_string_pretty(&cfg) {
+            Ok(s) => {
+                print!("{s}");
+                return ExitCode::SUCCESS;
+            }
+            Err(e) => {
+                eprintln!("lmap-server: {e}");
+                return ExitCode::from(2);
+            }
+        }
+    }
+    init_logging(&cfg);
+    let rt = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("lmap-server: tokio runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match rt.block_on(run(cfg)) {
+        Ok(()) => {
+            tracing::info!("exit 0");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            tracing::error!(error = %format!("{e:#}"), "fatal");
+            eprintln!("lmap-server: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,533 @@
+//! Server configuration: a TOML file, then `LMAP_*` environment variables, then command-line
+//! flags (each later source overrides the earlier ones, field by field). [`Args`] is the clap
+//! definition (its doc comments are `--help`); [`ServerConfig`] is the merged, validated result.
+//! Secrets (the bearer token) are wrapped in [`Secret`], whose `Debug` and `Serialize` redact
+//! them, so the effective config can be logged whole.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use clap::{Parser, ValueEnum};
+use serde::{Deserialize, Serialize};
+
+use crate::planner::PlannerConfig;
+
+/// A secret string: `Debug` and `Serialize` print `<redacted>`.
+#[derive(Clone, Default, PartialEq, Eq, Deserialize)]
+#[serde(transparent)]
+pub struct Secret(String);
+
+impl Secret {
+    /// Wraps a secret.
+    pub fn new(s: impl Into<String>) -> Self {
+        Secret(s.into())
+    }
+    /// The secret itself (compare it in constant time).
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("<redacted>")
+    }
+}
+
+impl Serialize for Secret {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str("<redacted>")
+    }
+}
+
+/// Log output format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum LogFormat {
+    /// Human-readable lines.
+    #[default]
+    Pretty,
+    /// One JSON object per event (with the span fields).
+    Json,
+}
+
+/// TLS identity of the gRPC listener (PEM files).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsConfig {
+    /// Certificate chain (PEM).
+    pub cert: PathBuf,
+    /// Private key (PEM).
+    pub key: PathBuf,
+}
+
+/// Request and resource limits (reported by `GetModelInfo`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LimitsConfig {
+    /// Smallest accepted `budget_ms`.
+    pub min_budget_ms: u32,
+    /// Largest accepted `budget_ms` (also the server maximum of every deadline).
+    pub max_budget_ms: u32,
+    /// Budget of an Act that sets none in an episode that set none.
+    pub default_budget_ms: u32,
+    /// Largest iteration cap (`max_iterations`, `overrides.iterations`).
+    pub max_iterations: u32,
+    /// Largest `overrides.depth`.
+    pub max_depth: u32,
+    /// Largest `overrides.root_candidates` (and `codes_per_state`).
+    pub max_root_candidates: u32,
+    /// Largest `overrides.outcome_samples`.
+    pub max_outcome_samples: u32,
+    /// Largest `overrides.leaf_parallelism`.
+    pub max_leaf_parallelism: u32,
+    /// Open episodes at most; StartEpisode beyond it is RESOURCE_EXHAUSTED.
+    pub max_sessions: u32,
+    /// Nodes of one tree at most (the planner's `max_nodes` of every episode).
+    pub max_tree_nodes: u32,
+    /// Nodes of all trees together; beyond it the least recently used idle episodes are evicted.
+    pub global_max_nodes: u64,
+    /// Longest client-chosen episode id.
+    pub max_episode_id_len: u32,
+    /// Largest request message, bytes (OUT_OF_RANGE beyond).
+    pub max_message_bytes: u32,
+    /// Seconds an episode may stay idle before it expires.
+    pub session_idle_ttl_s: u32,
+    /// How many ended/expired/evicted ids are remembered (to tell them from unknown ones).
+    pub remembered_ids: u32,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        LimitsConfig {
+            min_budget_ms: 1,
+            max_budget_ms: 10_000,
+            default_budget_ms: 100,
+            max_iterations: 100_000,
+            max_depth: 8,
+            max_root_candidates: 256,
+            max_outcome_samples: 64,
+            max_leaf_parallelism: 64,
+            max_sessions: 1024,
+            max_tree_nodes: 200_000,
+            global_max_nodes: 20_000_000,
+            max_episode_id_len: 64,
+            max_message_bytes: 1 << 20,
+            session_idle_ttl_s: 600,
+            remembered_ids: 4096,
+        }
+    }
+}
+
+/// The model executor (planner thread).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ExecutorConfig {
+    /// Rows of one forward pass at most, merged across episodes. 0 = no cross-episode batching
+    /// (every search's request is its own forward pass, no waiting).
+    pub max_batch_rows: u32,
+    /// How long the planner thread waits for more requests before running a batch that is not
+    /// full, microseconds.
+    pub max_wait_us: u64,
+    /// Acts queued for the planner thread at most (RESOURCE_EXHAUSTED beyond).
+    pub queue_capacity: u32,
+    /// Smallest deadline safety margin, milliseconds (the learned margin is never below it).
+    pub min_margin_ms: f64,
+    /// Run one forward pass per request kind and batch-size bucket before reporting SERVING.
+    pub warmup: bool,
+}
+
+impl Default for ExecutorConfig {
+    fn default() -> Self {
+        ExecutorConfig {
+            max_batch_rows: 256,
+            max_wait_us: 200,
+            queue_capacity: 4096,
+            min_margin_ms: 0.5,
+            warmup: true,
+        }
+    }
+}
+
+/// The whole configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerConfig {
+    /// Checkpoint directory (manifest.json + weights). Required.
+    pub checkpoint: Option<PathBuf>,
+    /// gRPC listen address.
+    pub listen: SocketAddr,
+    /// Prometheus `/metrics` listen address.
+    pub metrics_listen: SocketAddr,
+    /// Serve `/metrics` at all.
+    pub metrics: bool,
+    /// Log format.
+    pub log_format: LogFormat,
+    /// Log filter (`info`, `lmap_server=debug`, ...; RUST_LOG syntax).
+    pub log_level: String,
+    /// Serve gRPC reflection (it reveals the schema).
+    pub reflection: bool,
+    /// TLS identity; None = plaintext.
+    pub tls: Option<TlsConfig>,
+    /// Bearer token required on the planner service (health and reflection stay open).
+    pub auth_token: Option<Secret>,
+    /// File holding the bearer token (one line).
+    pub auth_token_file: Option<PathBuf>,
+    /// Seconds to wait for in-flight calls after SIGTERM/SIGINT before exiting anyway.
+    pub drain_timeout_s: u64,
+    /// Limits.
+    pub limits: LimitsConfig,
+    /// Executor.
+    pub executor: ExecutorConfig,
+    /// Planner defaults of every episode (the paper's unless set).
+    pub planner: PlannerConfig,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            checkpoint: None,
+            listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            metrics_listen: SocketAddr::from(([127, 0, 0, 1], 9090)),
+            metrics: true,
+            log_format: LogFormat::Pretty,
+            log_level: "info".into(),
+            reflection: true,
+            tls: None,
+            auth_token: None,
+            auth_token_file: None,
+            drain_timeout_s: 10,
+            limits: LimitsConfig::default(),
+            executor: ExecutorConfig::default(),
+            planner: PlannerConfig::default(),
+        }
+    }
+}
+
+/// A configuration problem; the message names the option.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read or parsed.
+    #[error("config file {path}: {message}")]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+    /// An option is out of range.
+    #[error("config {field}: {message}")]
+    Invalid {
+        /// The option (`limits.max_budget_ms`).
+        field: String,
+        /// Why.
+        message: String,
+    },
+}
+
+fn invalid(field: &str, message: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field: field.into(),
+        message: message.into(),
+    }
+}
+
+/// lmap-server: the L-MAP planning service (gRPC).
+///
+/// Every option can also be set in the TOML file given by --config and by an environment
+/// variable (shown as [env: ...]); flags override the environment, which overrides the file.
+/// The bearer token is read from LMAP_AUTH_TOKEN, --auth-token-file or the file's `auth_token`
+/// (never from a flag, so that it does not show in the process list).
+#[derive(Debug, Clone, Parser, Default)]
+#[command(name = "lmap-server", version, about, long_about)]
+pub struct Args {
+    /// TOML config file (sections: top level, [limits], [executor], [planner], [tls]).
+    #[arg(long, env = "LMAP_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Checkpoint directory to serve (required here or in the file).
+    #[arg(long, env = "LMAP_CHECKPOINT")]
+    pub checkpoint: Option<PathBuf>,
+    /// gRPC listen address [default: 127.0.0.1:50051].
+    #[arg(long, env = "LMAP_LISTEN")]
+    pub listen: Option<SocketAddr>,
+    /// Prometheus /metrics listen address [default: 127.0.0.1:9090].
+    #[arg(long, env = "LMAP_METRICS_LISTEN")]
+    pub metrics_listen: Option<SocketAddr>,
+    /// Do not serve /metrics.
+    #[arg(long, env = "LMAP_NO_METRICS")]
+    pub no_metrics: bool,
+    /// Log format [default: pretty].
+    #[arg(long, env = "LMAP_LOG_FORMAT", value_enum)]
+    pub log_format: Option<LogFormat>,
+    /// Log filter, RUST_LOG syntax [default: info].
+    #[arg(long, env = "LMAP_LOG_LEVEL")]
+    pub log_level: Option<String>,
+    /// Do not serve gRPC reflection.
+    #[arg(long, env = "LMAP_NO_REFLECTION")]
+    pub no_reflection: bool,
+    /// TLS certificate chain (PEM); with --tls-key enables TLS.
+    #[arg(long, env = "LMAP_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM).
+    #[arg(long, env = "LMAP_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// File holding the bearer token required on the planner service.
+    #[arg(long, env = "LMAP_AUTH_TOKEN_FILE")]
+    pub auth_token_file: Option<PathBuf>,
+    /// Seconds to wait for in-flight calls after SIGTERM/SIGINT [default: 10].
+    #[arg(long, env = "LMAP_DRAIN_TIMEOUT_S")]
+    pub drain_timeout_s: Option<u64>,
+    /// Smallest accepted budget_ms [default: 1].
+    #[arg(long, env = "LMAP_MIN_BUDGET_MS")]
+    pub min_budget_ms: Option<u32>,
+    /// Largest accepted budget_ms, also the server maximum of every deadline [default: 10000].
+    #[arg(long, env = "LMAP_MAX_BUDGET_MS")]
+    pub max_budget_ms: Option<u32>,
+    /// Budget of an Act that sets none [default: 100].
+    #[arg(long, env = "LMAP_DEFAULT_BUDGET_MS")]
+    pub default_budget_ms: Option<u32>,
+    /// Largest iteration cap [default: 100000].
+    #[arg(long, env = "LMAP_MAX_ITERATIONS")]
+    pub max_iterations: Option<u32>,
+    /// Largest planner depth override [default: 8].
+    #[arg(long, env = "LMAP_MAX_DEPTH")]
+    pub max_depth: Option<u32>,
+    /// Largest root_candidates / codes_per_state override [default: 256].
+    #[arg(long, env = "LMAP_MAX_ROOT_CANDIDATES")]
+    pub max_root_candidates: Option<u32>,
+    /// Largest leaf_parallelism override [default: 64].
+    #[arg(long, env = "LMAP_MAX_LEAF_PARALLELISM")]
+    pub max_leaf_parallelism: Option<u32>,
+    /// Open episodes at most [default: 1024].
+    #[arg(long, env = "LMAP_MAX_SESSIONS")]
+    pub max_sessions: Option<u32>,
+    /// Nodes of one tree at most [default: 200000].
+    #[arg(long, env = "LMAP_MAX_TREE_NODES")]
+    pub max_tree_nodes: Option<u32>,
+    /// Nodes of all trees at most; LRU idle episodes are evicted beyond [default: 20000000].
+    #[arg(long, env = "LMAP_GLOBAL_MAX_NODES")]
+    pub global_max_nodes: Option<u64>,
+    /// Largest request message in bytes [default: 1048576].
+    #[arg(long, env = "LMAP_MAX_MESSAGE_BYTES")]
+    pub max_message_bytes: Option<u32>,
+    /// Idle seconds before an episode expires [default: 600].
+    #[arg(long, env = "LMAP_SESSION_TTL_S")]
+    pub session_ttl_s: Option<u32>,
+    /// Rows per forward pass, merged across episodes; 0 = no cross-episode batching [default: 256].
+    #[arg(long, env = "LMAP_MAX_BATCH_ROWS")]
+    pub max_batch_rows: Option<u32>,
+    /// Microseconds to wait for more requests before running a partial batch [default: 200].
+    #[arg(long, env = "LMAP_MAX_WAIT_US")]
+    pub max_wait_us: Option<u64>,
+    /// Acts queued for the planner thread at most [default: 4096].
+    #[arg(long, env = "LMAP_QUEUE_CAPACITY")]
+    pub queue_capacity: Option<u32>,
+    /// Skip the warm-up forward passes.
+    #[arg(long, env = "LMAP_NO_WARMUP")]
+    pub no_warmup: bool,
+    /// Planner default, KEY=VALUE with a [planner] key (iterations=200, selection=puct, ...);
+    /// repeatable; LMAP_PLANNER takes a comma-separated list.
+    #[arg(long = "planner", env = "LMAP_PLANNER", value_delimiter = ',')]
+    pub planner: Vec<String>,
+    /// Print the effective configuration (TOML, secrets redacted) and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
+
+impl ServerConfig {
+    /// Reads the file (if any), applies the environment and flags (already merged by clap into
+    /// `args`), reads the token, and validates.
+    pub fn load(args: &Args) -> Result<ServerConfig, ConfigError> {
+        let mut cfg = match &args.config {
+            Some(p) => Self::from_file(p)?,
+            None => ServerConfig::default(),
+        };
+        cfg.apply(args)?;
+        if let Ok(tok) = std::env::var("LMAP_AUTH_TOKEN") {
+            if !tok.is_empty() {
+                cfg.auth_token = Some(Secret::new(tok));
+            }
+        }
+        if let Some(p) = cfg.auth_token_file.clone() {
+            let tok = std::fs::read_to_string(&p).map_err(|e| ConfigError::File {
+                path: p.clone(),
+                message: e.to_string(),
+            })?;
+            cfg.auth_token = Some(Secret::new(tok.trim()));
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Parses a TOML file.
+    pub fn from_file(path: &Path) -> Result<ServerConfig, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::File {
+            path: path.into(),
+            message: e.to_string(),
+        })?;
+        toml::from_str(&text).map_err(|e| ConfigError::File {
+            path: path.into(),
+            message: e.to_string(),
+        })
+    }
+
+    /// Overrides fields with the options set in `args`.
+    pub fn apply(&mut self, a: &Args) -> Result<(), ConfigError> {
+        macro_rules! set {
+            ($($src:ident => $($dst:ident).+),* $(,)?) => {
+                $(if let Some(v) = a.$src.clone() { self.$($dst).+ = v; })*
+            };
+        }
+        set!(
+            listen => listen,
+            metrics_listen => metrics_listen,
+            log_format => log_format,
+            log_level => log_level,
+            drain_timeout_s => drain_timeout_s,
+            min_budget_ms => limits.min_budget_ms,
+            max_budget_ms => limits.max_budget_ms,
+            default_budget_ms => limits.default_budget_ms,
+            max_iterations => limits.max_iterations,
+            max_depth => limits.max_depth,
+            max_root_candidates => limits.max_root_candidates,
+            max_leaf_parallelism => limits.max_leaf_parallelism,
+            max_sessions => limits.max_sessions,
+            max_tree_nodes => limits.max_tree_nodes,
+            global_max_nodes => limits.global_max_nodes,
+            max_message_bytes => limits.max_message_bytes,
+            session_ttl_s => limits.session_idle_ttl_s,
+            max_batch_rows => executor.max_batch_rows,
+            max_wait_us => executor.max_wait_us,
+            queue_capacity => executor.queue_capacity,
+        );
+        if a.checkpoint.is_some() {
+            self.checkpoint = a.checkpoint.clone();
+        }
+        if a.auth_token_file.is_some() {
+            self.auth_token_file = a.auth_token_file.clone();
+        }
+        if let (Some(cert), Some(key)) = (&a.tls_cert, &a.tls_key) {
+            self.tls = Some(TlsConfig {
+                cert: cert.clone(),
+                key: key.clone(),
+            });
+        }
+        if a.no_metrics {
+            self.metrics = false;
+        }
+        if a.no_reflection {
+            self.reflection = false;
+        }
+        if a.no_warmup {
+            self.executor.warmup = false;
+        }
+        if !a.planner.is_empty() {
+            self.planner = apply_planner_sets(&self.planner, &a.planner)?;
+        }
+        Ok(())
+    }
+
+    /// Range checks of every option that the planner does not check itself.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let l = &self.limits;
+        if l.min_budget_ms == 0 {
+            return Err(invalid("limits.min_budget_ms", "must be at least 1"));
+        }
+        if l.max_budget_ms < l.min_budget_ms {
+            return Err(invalid("limits.max_budget_ms", "must be >= min_budget_ms"));
+        }
+        if !(l.min_budget_ms..=l.max_budget_ms).contains(&l.default_budget_ms) {
+            return Err(invalid(
+                "limits.default_budget_ms",
+                "must be within [min_budget_ms, max_budget_ms]",
+            ));
+        }
+        let pos = [
+            ("limits.max_iterations", l.max_iterations),
+            ("limits.max_depth", l.max_depth),
+            ("limits.max_root_candidates", l.max_root_candidates),
+            ("limits.max_outcome_samples", l.max_outcome_samples),
+            ("limits.max_leaf_parallelism", l.max_leaf_parallelism),
+            ("limits.max_sessions", l.max_sessions),
+            ("limits.max_tree_nodes", l.max_tree_nodes),
+            ("limits.max_episode_id_len", l.max_episode_id_len),
+            ("limits.max_message_bytes", l.max_message_bytes),
+            ("limits.session_idle_ttl_s", l.session_idle_ttl_s),
+            ("executor.queue_capacity", self.executor.queue_capacity),
+        ];
+        for (field, v) in pos {
+            if v == 0 {
+                return Err(invalid(field, "must be at least 1"));
+            }
+        }
+        if l.max_message_bytes < 1024 {
+            return Err(invalid("limits.max_message_bytes", "must be at least 1024"));
+        }
+        if l.global_max_nodes < l.max_tree_nodes as u64 {
+            return Err(invalid(
+                "limits.global_max_nodes",
+                "must be >= max_tree_nodes",
+            ));
+        }
+        if !(self.executor.min_margin_ms.is_finite() && self.executor.min_margin_ms >= 0.0) {
+            return Err(invalid("executor.min_margin_ms", "must be finite and >= 0"));
+        }
+        if self.executor.max_wait_us > 1_000_000 {
+            return Err(invalid("executor.max_wait_us", "must be at most 1000000"));
+        }
+        let p = &self.planner;
+        let bounded = [
+            ("planner.iterations", p.iterations, l.max_iterations),
+            ("planner.depth", p.depth, l.max_depth),
+            (
+                "planner.root_candidates",
+                p.root_candidates,
+                l.max_root_candidates,
+            ),
+            (
+                "planner.codes_per_state",
+                p.codes_per_state,
+                l.max_root_candidates,
+            ),
+            (
+                "planner.outcome_samples",
+                p.outcome_samples,
+                l.max_outcome_samples,
+            ),
+            ("planner.leaf_batch", p.leaf_batch, l.max_leaf_parallelism),
+            ("planner.max_nodes", p.max_nodes, l.max_tree_nodes),
+        ];
+        for (field, v, max) in bounded {
+            if v > max {
+                return Err(invalid(field, format!("{v} exceeds the limit {max}")));
+            }
+        }
+        if self.checkpoint.is_none() {
+            return Err(invalid("checkpoint", "is required (--checkpoint DIR)"));
+        }
+        Ok(())
+    }
+}
+
+/// Applies `key=value` settings to a planner config (values are JSON, or bare strings).
+pub fn apply_planner_sets(
+    base: &PlannerConfig,
+    sets: &[String],
+) -> Result<PlannerConfig, ConfigError> {
+    let mut v = serde_json::to_value(base).map_err(|e| invalid("planner", e.to_string()))?;
+    for s in sets {
+        let (k, raw) = s
+            .split_once('=')
+            .ok_or_else(|| invalid("planner", format!("{s:?} is not KEY=VALUE")))?;
+        let (k, raw) = (k.trim(), raw.trim());
+        let obj = v
+            .as_object_mut()
+            .ok_or_else(|| invalid("planner", "not an object"))?;
+        if !obj.contains_key(k) {
+            return Err(invalid(&format!("planner.{k}"), "unknown planner option"));
+        }
+        let val = serde_json::from_str(raw).unwrap_or(serde_json::Value::String(raw.into()));
+        obj.insert(k.to_string(), val);
+    }
+    serde_json::from_value(v).map_err(|e| invalid("planner", e.to_string()))
+}

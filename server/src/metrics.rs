@@ -1,0 +1,199 @@
+//! Prometheus metrics. Base units (seconds), low-cardinality labels (never an episode id).
+//! Served as Prometheus text at `GET /metrics` on the metrics port ([`serve_metrics`]).
+//!
+//! | name | type | labels | meaning |
+//! |---|---|---|---|
+//! | `lmap_requests_total` | counter | `rpc`, `code` | finished gRPC calls by method and status code (every call, including ones rejected by auth, decoding or size limits; `CANCELLED` when the client went away) |
+//! | `lmap_request_duration_seconds` | histogram | `rpc` | wall time of every gRPC call (streams: whole stream) |
+//! | `lmap_act_duration_seconds` | histogram | `outcome` (`ok`, `error`) | Act latency as the handler sees it (unary and stream) |
+//! | `lmap_stream_messages_total` | counter | `kind` (`start`, `act`, `end`, `empty`), `code` | ActStream messages by kind and status |
+//! | `lmap_act_queue_seconds` | histogram | | arrival of an Act to the start of its search |
+//! | `lmap_act_search_seconds` | histogram | | search time of a decision |
+//! | `lmap_decision_iterations` | histogram | | MCTS iterations per decision |
+//! | `lmap_decisions_total` | counter | `rerooted`, `budget_cut` | decisions delivered |
+//! | `lmap_tree_nodes` | histogram | | tree nodes at the end of a decision |
+//! | `lmap_tree_reused_nodes` | histogram | | nodes carried over by re-rooting |
+//! | `lmap_tree_nodes_total` | gauge | | nodes of all episodes' trees |
+//! | `lmap_budget_slack_seconds` | histogram | | hard deadline minus answer time (negative: late) |
+//! | `lmap_deadline_overruns_total` | counter | `outcome` (`cut`: best-so-far at the hard deadline, `late`: answered after it, `no_decision`: DEADLINE_EXCEEDED) | deadline overruns |
+//! | `lmap_deadline_margin_seconds` | gauge | | current learned safety margin |
+//! | `lmap_model_forward_seconds` | histogram | `model` (`prior`, `vqvae`), `kind` | one merged forward pass |
+//! | `lmap_model_batch_rows` | histogram | `model`, `kind` | rows of a merged forward pass |
+//! | `lmap_model_batch_requests` | histogram | `model`, `kind` | searches merged into one forward pass |
+//! | `lmap_model_errors_total` | counter | `model`, `kind` | failed forward passes |
+//! | `lmap_active_searches` | gauge | | decisions in progress on the planner thread |
+//! | `lmap_cancelled_total` | counter | `stage` (`queued`, `search`) | Acts whose caller went away |
+//! | `lmap_panics_total` | counter | `where` (`search`, `model`) | caught panics |
+//! | `lmap_executor_restarts_total` | counter | | planner-loop restarts |
+//! | `lmap_sessions_active` | gauge | | open episodes |
+//! | `lmap_sessions_started_total` | counter | | episodes opened |
+//! | `lmap_sessions_closed_total` | counter | `reason` (`ended`, `expired`, `evicted`) | episodes closed |
+//! | `lmap_build_info` | gauge (1) | `version`, `model_digest` | what is served |
+
+use std::net::SocketAddr;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpListener;
+
+pub const REQUESTS: &str = "lmap_requests_total";
+pub const REQUEST_SECONDS: &str = "lmap_request_duration_seconds";
+pub const ACT_SECONDS: &str = "lmap_act_duration_seconds";
+pub const STREAM_MESSAGES: &str = "lmap_stream_messages_total";
+pub const QUEUE_SECONDS: &str = "lmap_act_queue_seconds";
+pub const SEARCH_SECONDS: &str = "lmap_act_search_seconds";
+pub const ITERATIONS: &str = "lmap_decision_iterations";
+pub const DECISIONS: &str = "lmap_decisions_total";
+pub const TREE_NODES: &str = "lmap_tree_nodes";
+pub const REUSED_NODES: &str = "lmap_tree_reused_nodes";
+pub const TREE_NODES_TOTAL: &str = "lmap_tree_nodes_total";
+pub const BUDGET_SLACK: &str = "lmap_budget_slack_seconds";
+pub const DEADLINE_OVERRUNS: &str = "lmap_deadline_overruns_total";
+pub const DEADLINE_MARGIN: &str = "lmap_deadline_margin_seconds";
+pub const FORWARD_SECONDS: &str = "lmap_model_forward_seconds";
+pub const BATCH_ROWS: &str = "lmap_model_batch_rows";
+pub const BATCH_REQUESTS: &str = "lmap_model_batch_requests";
+pub const MODEL_ERRORS: &str = "lmap_model_errors_total";
+pub const ACTIVE_SEARCHES: &str = "lmap_active_searches";
+pub const CANCELLED: &str = "lmap_cancelled_total";
+pub const PANICS: &str = "lmap_panics_total";
+pub const EXECUTOR_RESTARTS: &str = "lmap_executor_restarts_total";
+pub const SESSIONS_ACTIVE: &str = "lmap_sessions_active";
+pub const SESSIONS_STARTED: &str = "lmap_sessions_started_total";
+pub const SESSIONS_CLOSED: &str = "lmap_sessions_closed_total";
+pub const BUILD_INFO: &str = "lmap_build_info";
+
+/// Latency buckets, seconds: 50 µs to ~100 s, geometric ×1.5 (finer around 10–200 ms budgets).
+pub fn latency_buckets() -> Vec<f64> {
+    let mut v = Vec::new();
+    let mut b = 5e-5;
+    while b < 100.0 {
+        v.push(b);
+        b *= 1.5;
+    }
+    v
+}
+
+/// Slack buckets, seconds, symmetric around 0.
+fn slack_buckets() -> Vec<f64> {
+    let pos: Vec<f64> = latency_buckets()
+        .into_iter()
+        .filter(|&b| b <= 10.0)
+        .collect();
+    let mut v: Vec<f64> = pos.iter().rev().map(|b| -b).collect();
+    v.push(0.0);
+    v.extend(pos);
+    v
+}
+
+/// Powers of two up to 2^20 (batch rows, iterations, nodes).
+fn count_buckets() -> Vec<f64> {
+    (0..=20).map(|i| (1u64 << i) as f64).collect()
+}
+
+static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
+
+/// Installs the global Prometheus recorder once per process (later calls return the same
+/// handle). None if another recorder was installed first.
+pub fn install() -> Option<PrometheusHandle> {
+    HANDLE
+        .get_or_init(|| {
+            let b = PrometheusBuilder::new()
+                .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), &latency_buckets())
+                .and_then(|b| {
+                    b.set_buckets_for_metric(Matcher::Full(BUDGET_SLACK.into()), &slack_buckets())
+                })
+                .and_then(|b| {
+                    b.set_buckets_for_metric(Matcher::Full(BATCH_ROWS.into()), &count_buckets())
+                })
+                .and_then(|b| {
+                    b.set_buckets_for_metric(Matcher::Full(BATCH_REQUESTS.into()), &count_buckets())
+                })
+                .and_then(|b| {
+                    b.set_buckets_for_metric(Matcher::Full(ITERATIONS.into()), &count_buckets())
+                })
+                .and_then(|b| {
+                    b.set_buckets_for_metric(Matcher::Full(TREE_NODES.into()), &count_buckets())
+                })
+                .and_then(|b| {
+                    b.set_buckets_for_metric(Matcher::Full(REUSED_NODES.into()), &count_buckets())
+                });
+            let handle = b.and_then(|b| b.install_recorder()).ok()?;
+            describe();
+            Some(handle)
+        })
+        .clone()
+}
+
+fn describe() {
+    use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
+    describe_counter!(REQUESTS, "Finished gRPC calls by method and status code");
+    describe_histogram!(REQUEST_SECONDS, Unit::Seconds, "Wall time of gRPC calls");
+    describe_histogram!(ACT_SECONDS, Unit::Seconds, "Act latency");
+    describe_histogram!(QUEUE_SECONDS, Unit::Seconds, "Act arrival to search start");
+    describe_histogram!(SEARCH_SECONDS, Unit::Seconds, "Search time per decision");
+    describe_histogram!(ITERATIONS, "MCTS iterations per decision");
+    describe_histogram!(FORWARD_SECONDS, Unit::Seconds, "Merged forward pass time");
+    describe_histogram!(BATCH_ROWS, "Rows per merged forward pass");
+    describe_histogram!(
+        BUDGET_SLACK,
+        Unit::Seconds,
+        "Hard deadline minus answer time"
+    );
+    describe_counter!(DEADLINE_OVERRUNS, "Deadline overruns");
+    describe_gauge!(SESSIONS_ACTIVE, "Open episodes");
+    describe_counter!(SESSIONS_CLOSED, "Episodes closed by reason");
+    describe_gauge!(TREE_NODES_TOTAL, "Nodes of all trees");
+}
+
+/// Serves `GET /metrics` (Prometheus text) on `listener` until the task is dropped; also runs
+/// the recorder's upkeep.
+pub async fn serve_metrics(listener: TcpListener, handle: PrometheusHandle) {
+    let upkeep = handle.clone();
+    tokio::spawn(async move {
+        let mut t = tokio::time::interval(Duration::from_secs(5));
+        loop {
+            t.tick().await;
+            upkeep.run_upkeep();
+        }
+    });
+    loop {
+        let Ok((mut sock, _)) = listener.accept().await else {
+            continue;
+        };
+        let handle = handle.clone();
+        tokio::spawn(async move {
+            let mut buf = vec![0u8; 4096];
+            let n = match tokio::time::timeout(Duration::from_secs(5), sock.read(&mut buf)).await {
+                Ok(Ok(n)) => n,
+                _ => return,
+            };
+            let head = String::from_utf8_lossy(&buf[..n]);
+            let path = head.split_whitespace().nth(1).unwrap_or("");
+            let (status, ctype, body) = if head.starts_with("GET ")
+                && (path == "/metrics" || path.starts_with("/metrics?"))
+            {
+                ("200 OK", "text/plain; version=0.0.4", handle.render())
+            } else {
+                (
+                    "404 Not Found",
+                    "text/plain",
+                    "not found: try /metrics\n".to_string(),
+                )
+            };
+            let resp = format!(
+                "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+                body.len()
+            );
+            let _ = sock.write_all(resp.as_bytes()).await;
+            let _ = sock.shutdown().await;
+        });
+    }
+}
+
+/// Binds the metrics listener (port 0 picks a free port).
+pub async fn bind(addr: SocketAddr) -> std::io::Result<TcpListener> {
+    TcpListener::bind(addr).await
+}

@@ -1,0 +1,353 @@
+//! Assembles and runs the server: the planner thread, sessions, the gRPC services (planner,
+//! `grpc.health.v1`, reflection) behind the request-counting layer, the TTL reaper, and
+//! graceful shutdown (health NOT_SERVING, no new episodes, in-flight calls finish within
+//! `drain_timeout_s`).
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tonic::transport::{Identity, Server, ServerTlsConfig};
+
+use crate::config::ServerConfig;
+use crate::executor::{EvaluatorFactory, ExecState, Executor};
+use crate::layer::CountLayer;
+use crate::metrics as m;
+use crate::planner::{Evaluator, ModelSpec};
+use crate::proto::{self, planner_server::PlannerServer};
+use crate::service::{Core, ModelIdentity, ObsNormalizer, PlannerService};
+use crate::sessions::{SessionLimits, Sessions};
+
+/// What the server serves: model sizes, identity, normalizer, and how to build the evaluator
+/// (on the planner thread).
+pub struct Backend {
+    /// Model sizes.
+    pub spec: ModelSpec,
+    /// For `GetModelInfo`.
+    pub identity: ModelIdentity,
+    /// Raw → normalized observations (None: observations are used as they are).
+    pub normalizer: Option<ObsNormalizer>,
+    /// Builds the evaluator on the planner thread.
+    pub factory: EvaluatorFactory,
+}
+
+/// Failure to start or run the server.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// The checkpoint could not be loaded.
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint {
+        /// Its directory.
+        path: String,
+        /// What failed.
+        message: String,
+    },
+    /// TLS files could not be read.
+    #[error("tls: {0}")]
+    Tls(String),
+    /// The transport failed.
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// Socket setup failed.
+    #[error("io: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+impl Backend {
+    /// Loads a checkpoint directory (validated against its manifest) for CPU inference with one
+    /// intra-op thread.
+    pub fn from_checkpoint(dir: &Path) -> Result<Backend, ServerError> {
+        use lmap_models::{Checkpoint, InferenceModel};
+        let err = |e: lmap_models::ModelError| ServerError::Checkpoint {
+            path: dir.display().to_string(),
+            message: e.to_string(),
+        };
+        let ckpt = Checkpoint::load(dir, tch::Device::Cpu).map_err(err)?;
+        let digest = ckpt.digest().map_err(err)?;
+        let man = ckpt.manifest.clone();
+        let n = &man.normalization;
+        if n.obs_mean.len() != man.shape.obs_dim || n.obs_std.len() != man.shape.obs_dim {
+            return Err(ServerError::Checkpoint {
+                path: dir.display().to_string(),
+                message: "normalization.obs_mean/obs_std do not have obs_dim values".into(),
+            });
+        }
+        let normalizer = ObsNormalizer {
+            mean: n.obs_mean.clone(),
+            std: n
+                .obs_std
+                .iter()
+                .map(|s| if *s > 0.0 { *s } else { 1.0 })
+                .collect(),
+        };
+        let spec = ModelSpec {
+            obs_dim: man.shape.obs_dim,
+            act_dim: man.shape.act_dim,
+            macro_len: man.shape.macro_len,
+            codebook_size: man.model.codebook_size,
+        };
+        let name = dir
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| man.env.env_id.clone());
+        let identity = ModelIdentity {
+            env_id: man.env.env_id.clone(),
+            name,
+            digest,
+            precision: "f32".into(),
+        };
+        let path = dir.to_path_buf();
+        let mut first = Some(ckpt);
+        let factory: EvaluatorFactory = Box::new(move || {
+            // One intra-op thread (toolchain.md §2); it is a per-thread setting.
+            lmap_models::set_threads(1);
+            let ckpt = match first.take() {
+                Some(c) => c,
+                None => Checkpoint::load(&path, tch::Device::Cpu).map_err(|e| e.to_string())?,
+            };
+            let _guard = tch::no_grad_guard();
+            Ok(
+                Box::new(crate::model::ModelEvaluator::new(InferenceModel::new(ckpt)))
+                    as Box<dyn Evaluator>,
+            )
+        });
+        Ok(Backend {
+            spec,
+            identity,
+            normalizer: Some(normalizer),
+            factory,
+        })
+    }
+}
+
+/// A running server (for tests and the binary).
+pub struct Running {
+    /// gRPC address.
+    pub addr: SocketAddr,
+    shutdown: Option<tokio::sync::oneshot::Sender<()>>,
+    join: tokio::task::JoinHandle<Result<(), ServerError>>,
+    core: Arc<Core>,
+}
+
+impl Running {
+    /// Starts graceful shutdown and waits for it.
+    pub async fn stop(mut self) -> Result<(), ServerError> {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        match self.join.await {
+            Ok(r) => r,
+            Err(e) => Err(ServerError::Io(std::io::Error::other(e.to_string()))),
+        }
+    }
+
+    /// Open episodes.
+    pub fn sessions(&self) -> usize {
+        self.core.sessions.len()
+    }
+
+    /// Nodes of all trees.
+    pub fn total_nodes(&self) -> i64 {
+        self.core.sessions.total_nodes()
+    }
+
+    /// Expires idle episodes now (the reaper does it every second).
+    pub fn expire_now(&self) -> usize {
+        self.core.sessions.expire_idle()
+    }
+
+    /// Waits until the planner thread is warm (or failed).
+    pub async fn ready(&self) -> ExecState {
+        let mut rx = self.core.executor.state();
+        loop {
+            let s = rx.borrow().clone();
+            if s != ExecState::Starting {
+                return s;
+            }
+            if rx.changed().await.is_err() {
+                return rx.borrow().clone();
+            }
+        }
+    }
+}
+
+/// Binds `cfg.listen` and spawns the server on the current runtime; it stops on
+/// [`Running::stop`].
+pub async fn spawn(cfg: ServerConfig, backend: Backend) -> Result<Running, ServerError> {
+    let listener = TcpListener::bind(cfg.listen).await?;
+    spawn_on(cfg, backend, listener).await
+}
+
+/// As [`spawn`], on a bound listener.
+pub async fn spawn_on(
+    cfg: ServerConfig,
+    backend: Backend,
+    listener: TcpListener,
+) -> Result<Running, ServerError> {
+    let addr = listener.local_addr()?;
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let core = build_core(cfg, backend);
+    let c = core.clone();
+    let join = tokio::spawn(async move {
+        run(c, listener, async {
+            let _ = rx.await;
+        })
+        .await
+    });
+    Ok(Running {
+        addr,
+        shutdown: Some(tx),
+        join,
+        core,
+    })
+}
+
+fn build_core(cfg: ServerConfig, backend: Backend) -> Arc<Core> {
+    let l = &cfg.limits;
+    let sessions = Sessions::new(SessionLimits {
+        max_sessions: l.max_sessions as usize,
+        idle_ttl: Duration::from_secs(l.session_idle_ttl_s as u64),
+        global_max_nodes: l.global_max_nodes,
+        remembered: l.remembered_ids as usize,
+    });
+    let mut planner = cfg.planner.clone();
+    planner.max_nodes = planner.max_nodes.min(l.max_tree_nodes);
+    let mut cfg = cfg;
+    cfg.planner = planner;
+    let executor = Executor::start(backend.factory, backend.spec, cfg.executor.clone());
+    metrics::gauge!(m::BUILD_INFO, "version" => env!("CARGO_PKG_VERSION"), "model_digest" => backend.identity.digest.clone()).set(1.0);
+    Arc::new(Core::new(
+        cfg,
+        backend.spec,
+        backend.identity,
+        backend.normalizer,
+        sessions,
+        executor,
+    ))
+}
+
+/// Serves on `listener` until `shutdown` resolves, then drains and returns.
+pub async fn run(
+    core: Arc<Core>,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServerError> {
+    let cfg = core.cfg.clone();
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter
+        .set_service_status(proto::SERVICE_NAME, tonic_health::ServingStatus::NotServing)
+        .await;
+    reporter
+        .set_service_status("", tonic_health::ServingStatus::NotServing)
+        .await;
+    {
+        let reporter = reporter.clone();
+        let mut state = core.executor.state();
+        tokio::spawn(async move {
+            loop {
+                let s = state.borrow().clone();
+                match s {
+                    ExecState::Ready => {
+                        reporter
+                            .set_service_status(
+                                proto::SERVICE_NAME,
+                                tonic_health::ServingStatus::Serving,
+                            )
+                            .await;
+                        reporter
+                            .set_service_status("", tonic_health::ServingStatus::Serving)
+                            .await;
+                        tracing::info!("planner ready: health SERVING");
+                        return;
+                    }
+                    ExecState::Failed(e) => {
+                        tracing::error!(error = %e, "planner failed; health stays NOT_SERVING");
+                        return;
+                    }
+                    ExecState::Starting => {}
+                }
+                if state.changed().await.is_err() {
+                    return;
+                }
+            }
+        });
+    }
+    let reaper = {
+        let core = core.clone();
+        let every = Duration::from_secs((cfg.limits.session_idle_ttl_s as u64 / 4).clamp(1, 60));
+        tokio::spawn(async move {
+            let mut t = tokio::time::interval(every);
+            loop {
+                t.tick().await;
+                core.sessions.expire_idle();
+            }
+        })
+    };
+    let limit = cfg.limits.max_message_bytes as usize;
+    let planner = PlannerServer::new(PlannerService::new(core.clone()))
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(16 * limit);
+    let mut builder = Server::builder();
+    if let Some(tls) = &cfg.tls {
+        let cert = std::fs::read(&tls.cert)
+            .map_err(|e| ServerError::Tls(format!("{}: {e}", tls.cert.display())))?;
+        let key = std::fs::read(&tls.key)
+            .map_err(|e| ServerError::Tls(format!("{}: {e}", tls.key.display())))?;
+        builder = builder
+            .tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))
+            .map_err(|e| ServerError::Tls(e.to_string()))?;
+    }
+    let reflection = if cfg.reflection {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+            .build_v1()
+            .ok()
+    } else {
+        None
+    };
+    let router = builder
+        .layer(CountLayer)
+        .add_service(health)
+        .add_optional_service(reflection)
+        .add_service(planner);
+    let (drain_tx, drain_rx) = tokio::sync::oneshot::channel::<()>();
+    let draining = {
+        let core = core.clone();
+        let reporter = reporter.clone();
+        async move {
+            shutdown.await;
+            core.draining.store(true, Ordering::Relaxed);
+            reporter
+                .set_service_status(proto::SERVICE_NAME, tonic_health::ServingStatus::NotServing)
+                .await;
+            reporter
+                .set_service_status("", tonic_health::ServingStatus::NotServing)
+                .await;
+            tracing::info!("shutting down: health NOT_SERVING, draining in-flight calls");
+            let _ = drain_tx.send(());
+        }
+    };
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let serve = router.serve_with_incoming_shutdown(incoming, draining);
+    tokio::pin!(serve);
+    let drain_timeout = Duration::from_secs(cfg.drain_timeout_s);
+    let result = tokio::select! {
+        r = &mut serve => r.map_err(ServerError::from),
+        _ = async {
+            let _ = drain_rx.await;
+            tokio::time::sleep(drain_timeout).await;
+        } => {
+            tracing::warn!(seconds = drain_timeout.as_secs(), "drain timeout: exiting with calls in flight");
+            Ok(())
+        }
+    };
+    reaper.abort();
+    let c = core.clone();
+    let _ = tokio::task::spawn_blocking(move || c.executor.shutdown()).await;
+    tracing::info!(open_episodes = core.sessions.len(), "server stopped");
+    result
+}
