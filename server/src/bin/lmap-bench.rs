@@ -12,11 +12,13 @@ use clap::{Parser, Subcommand};
 use lmap_models::checkpoint::Checkpoint;
 use lmap_models::config::{EnvConfig, ModelConfig, TokenShape};
 use lmap_models::dataset::Normalizer;
+use lmap_models::inference::{InferenceOptions, Precision};
+use lmap_models::transformer::block_flops_per_token;
 use lmap_models::vqvae::VqLossConfig;
 use lmap_models::{InferenceModel, Manifest};
 use lmap_server::model::ModelEvaluator;
 use lmap_server::planner::{
-    decide, Decision, EpisodeSearch, Evaluator, PlannerConfig, RequestKind,
+    decide, Compat, Decision, EpisodeSearch, Evaluator, PlannerConfig, RequestKind,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -48,6 +50,20 @@ enum Command {
         /// Decisions per time budget.
         #[arg(long, default_value_t = 40)]
         budget_decisions: usize,
+    },
+    /// The official planner's work done step by step cheaper, side by side in one run.
+    Speedup {
+        /// Model widths (the official model at 512 and at 128: 4 layers, K = 512, code 512).
+        #[arg(long, value_delimiter = ',', default_value = "128,512")]
+        widths: Vec<usize>,
+        #[arg(long, value_delimiter = ',', default_value = "2,3,4")]
+        depths: Vec<u32>,
+        /// Timed decisions per configuration (fewer when one decision takes seconds).
+        #[arg(long, default_value_t = 7)]
+        reps: usize,
+        /// Wall-clock cap per configuration, seconds (at least two decisions are timed).
+        #[arg(long, default_value_t = 20.0)]
+        max_seconds: f64,
     },
 }
 
@@ -233,6 +249,203 @@ fn planner_bench(
     Ok(())
 }
 
+/// Median decision latency of the official planner (reference/official-latency.md), seconds, by
+/// (width, depth): single thread, same machine kind, random-init hopper models.
+fn official_latency(width: usize, depth: u32) -> Option<f64> {
+    match (width, depth) {
+        (512, 2) => Some(0.590),
+        (512, 3) => Some(3.893),
+        (512, 4) => Some(31.90),
+        (128, 2) => Some(0.079),
+        (128, 3) => Some(0.425),
+        (128, 4) => Some(3.926),
+        _ => None,
+    }
+}
+
+/// The official model at a width: 4 layers each, 4 heads, K = 512, code dimension 512.
+fn official_model(width: usize) -> ModelConfig {
+    ModelConfig {
+        width,
+        code_dim: 512,
+        ..ModelConfig::paper()
+    }
+}
+
+struct Step {
+    name: &'static str,
+    options: InferenceOptions,
+    planner: PlannerConfig,
+}
+
+fn steps(depth: u32) -> Vec<Step> {
+    let official = PlannerConfig {
+        depth,
+        compat: Compat::Official,
+        ..Default::default()
+    };
+    let full = InferenceOptions::full_work();
+    let shared = InferenceOptions {
+        share_prefixes: true,
+        ..full
+    };
+    let merged = InferenceOptions {
+        merge_duplicates: true,
+        ..shared
+    };
+    let bf16 = InferenceOptions {
+        precision: Precision::Bf16,
+        ..merged
+    };
+    // Budget-aware: pre-construct the root and its children's states, let 100 iterations (16
+    // leaves a round) expand the rest online.
+    let lean = PlannerConfig {
+        depth,
+        prebuild_depth: 2,
+        leaf_batch: 16,
+        ..Default::default()
+    };
+    vec![
+        Step {
+            name: "fp32, same work",
+            options: full,
+            planner: official.clone(),
+        },
+        Step {
+            name: "+ shared prefixes",
+            options: shared,
+            planner: official.clone(),
+        },
+        Step {
+            name: "+ duplicate merging",
+            options: merged,
+            planner: official.clone(),
+        },
+        Step {
+            name: "+ bf16",
+            options: bf16,
+            planner: official,
+        },
+        Step {
+            name: "+ budget-aware expansion",
+            options: bf16,
+            planner: lean,
+        },
+    ]
+}
+
+fn speedup_bench(widths: &[usize], depths: &[u32], reps: usize, max_seconds: f64) -> Result<()> {
+    println!("lmap-bench speedup: the official planner's decision, step by step cheaper (one run, 1 thread)");
+    println!("official settings M=16 λ=0.5 N=4 B=4 μ=0.5, 100 iterations, cold trees, random-init hopper models");
+    println!(
+        "official latency: reference/official-latency.md (same machine kind, torch 2.13, 1 thread)"
+    );
+    for &width in widths {
+        let model = official_model(width);
+        let peak32 = matmul_peak(512, width as i64);
+        let peak16 = matmul_peak_bf16(512, width as i64);
+        let e = width as f64;
+        let prior_tok =
+            block_flops_per_token(model.prior_layers, width) + 2.0 * e * model.codebook_size as f64;
+        let dec_tok = block_flops_per_token(model.decoder_layers, width)
+            + 2.0 * (11.0 + model.code_dim as f64) * e
+            + 2.0 * e * 22.0;
+        println!("\n== width {width} (4 layers, K 512): matmul peak fp32 {peak32:.0} GFLOP/s, bf16 {peak16:.0} GFLOP/s ([512×{width}]×[{width}×{}])", 4 * width);
+        println!(
+            "{:>2} {:<26} | {:>8} {:>8} {:>8} | {:>8} {:>9} {:>7} | {:>9} {:>9} | {:>7}",
+            "D",
+            "configuration",
+            "prior",
+            "decoder",
+            "GFLOP",
+            "GFLOP/s",
+            "% peak",
+            "rows",
+            "median ms",
+            "p99 ms",
+            "× official"
+        );
+        for &depth in depths {
+            for step in steps(depth) {
+                let ckpt = Checkpoint::untrained(hopper_manifest(model.clone()), Device::Cpu)?;
+                let mut eval =
+                    ModelEvaluator::new(InferenceModel::with_options(ckpt, step.options));
+                let spec = eval.spec();
+                let mut rng = ChaCha8Rng::seed_from_u64(11);
+                let mut times = Vec::new();
+                let mut work = Vec::new();
+                let mut model_s = Vec::new();
+                let started = Instant::now();
+                let mut rep = 0u64;
+                let mut warmed = false;
+                while times.len() < reps
+                    && (times.len() < 2 || started.elapsed().as_secs_f64() < max_seconds)
+                {
+                    let mut search = EpisodeSearch::new(spec, step.planner.clone(), rep)?;
+                    rep += 1;
+                    let obs = random_obs(&mut rng, spec.obs_dim);
+                    eval.model.reset_counters();
+                    let t = Instant::now();
+                    let d = decide(&mut eval, &mut search, &obs, None, None, 1)?;
+                    let secs = t.elapsed().as_secs_f64();
+                    // One untimed warm-up unless a decision takes seconds anyway.
+                    if !warmed && secs < 2.0 {
+                        warmed = true;
+                        continue;
+                    }
+                    warmed = true;
+                    times.push(secs);
+                    work.push((
+                        eval.model.counters(),
+                        d.stats.model_calls.decode_two.rows + d.stats.model_calls.decode_one.rows,
+                    ));
+                    model_s.push(d.stats.model_time.as_secs_f64());
+                }
+                times.sort_by(|a, b| a.total_cmp(b));
+                let n = work.len() as f64;
+                let prior = work.iter().map(|w| w.0.prior_tokens as f64).sum::<f64>() / n;
+                let dec = work.iter().map(|w| w.0.decoder_tokens as f64).sum::<f64>() / n;
+                let rows = work.iter().map(|w| w.1 as f64).sum::<f64>() / n;
+                let flop = prior * prior_tok + dec * dec_tok;
+                let ms = model_s.iter().sum::<f64>() / n;
+                let peak = if step.options.precision == Precision::Bf16 {
+                    peak16
+                } else {
+                    peak32
+                };
+                let median = percentile(&times, 0.5);
+                let ratio = official_latency(width, depth)
+                    .map(|o| format!("{:>6.1}×", o / median))
+                    .unwrap_or_else(|| "-".into());
+                println!(
+                    "{depth:>2} {:<26} | {prior:>8.0} {dec:>8.0} {:>8.2} | {:>8.1} {:>8.0}% {rows:>7.0} | {:>9.1} {:>9.1} | {ratio:>7}",
+                    step.name,
+                    flop / 1e9,
+                    flop / ms / 1e9,
+                    flop / ms / 1e9 / peak * 100.0,
+                    median * 1e3,
+                    percentile(&times, 0.99) * 1e3,
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+fn matmul_peak_bf16(rows: i64, e: i64) -> f64 {
+    let a = Tensor::randn([rows, e], (Kind::BFloat16, Device::Cpu));
+    let b = Tensor::randn([e, 4 * e], (Kind::BFloat16, Device::Cpu));
+    let _ = a.matmul(&b);
+    let mut best = f64::INFINITY;
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_millis(300) {
+        let t = Instant::now();
+        let _ = a.matmul(&b);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    2.0 * (rows * e * 4 * e) as f64 / best / 1e9
+}
+
 fn main() -> Result<()> {
     lmap_models::set_threads(1);
     tch::manual_seed(0);
@@ -243,5 +456,11 @@ fn main() -> Result<()> {
             full,
             budget_decisions,
         } => planner_bench(&presets, reps, full, budget_decisions),
+        Command::Speedup {
+            widths,
+            depths,
+            reps,
+            max_seconds,
+        } => speedup_bench(&widths, &depths, reps, max_seconds),
     }
 }
