@@ -1,0 +1,246 @@
+//! lmap-load: loopback load benchmark of the planning service. Starts the server in-process
+//! (real tonic over 127.0.0.1, the given checkpoint) once with cross-episode batching and once
+//! without (`max_batch_rows = 0`), and for each concurrency drives that many episodes, each in
+//! its own task calling Act back to back with a fixed budget and iteration cap. Prints
+//! decisions/s, iterations/s, Act latency p50/p99, the mean merged forward pass (rows and
+//! searches), the budget-cut rate and the deadline-overrun rate (latency > budget), and the
+//! batching/no-batching throughput ratio per concurrency.
+//!
+//! Observations are drawn around the checkpoint's observation mean (no environment), so every
+//! decision starts a cold tree.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Parser;
+use lmap_server::config::ServerConfig;
+use lmap_server::metrics as m;
+use lmap_server::proto::planner_client::PlannerClient;
+use lmap_server::proto::{self};
+use lmap_server::server::{self, Backend};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tokio::sync::Mutex;
+
+#[derive(Parser, Debug)]
+#[command(name = "lmap-load", about = "Loopback load benchmark of lmap-server")]
+struct Args {
+    /// Checkpoint directory.
+    #[arg(long)]
+    checkpoint: std::path::PathBuf,
+    /// Concurrent episodes (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,4,16,64")]
+    episodes: Vec<usize>,
+    /// Act budget, milliseconds.
+    #[arg(long, default_value_t = 200)]
+    budget_ms: u32,
+    /// Iteration cap per decision.
+    #[arg(long, default_value_t = 50)]
+    iterations: u32,
+    /// Seconds per cell.
+    #[arg(long, default_value_t = 4.0)]
+    seconds: f64,
+    /// Rows per merged forward pass with batching on.
+    #[arg(long, default_value_t = 256)]
+    max_batch_rows: u32,
+    /// Batch wait, microseconds, with batching on.
+    #[arg(long, default_value_t = 200)]
+    max_wait_us: u64,
+}
+
+#[derive(Debug, Clone, Default)]
+struct Cell {
+    decisions: usize,
+    iterations: u64,
+    secs: f64,
+    lat: Vec<f64>,
+    cut: usize,
+    over: usize,
+    errors: usize,
+    rows_per_pass: f64,
+    searches_per_pass: f64,
+}
+
+fn pct(v: &[f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    s[((s.len() - 1) as f64 * p).round() as usize]
+}
+
+fn metric(text: &str, name: &str) -> f64 {
+    text.lines()
+        .filter(|l| l.starts_with(name) && l[name.len()..].starts_with(['{', ' ']))
+        .filter_map(|l| l.rsplit(' ').next().and_then(|v| v.parse::<f64>().ok()))
+        .sum()
+}
+
+async fn cell(
+    client: &PlannerClient<tonic::transport::Channel>,
+    n: usize,
+    args: &Args,
+    mean: &[f32],
+    std: &[f32],
+    handle: &metrics_exporter_prometheus::PrometheusHandle,
+    tag: &str,
+) -> anyhow::Result<Cell> {
+    let mut c = client.clone();
+    let mut ids = Vec::new();
+    for i in 0..n {
+        let id = format!("{tag}-{n}-{i}");
+        c.start_episode(proto::StartEpisodeRequest {
+            episode_id: id.clone(),
+            seed: Some(i as u64),
+            default_budget_ms: None,
+            overrides: None,
+        })
+        .await?;
+        ids.push(id);
+    }
+    let before = handle.render();
+    let out = Arc::new(Mutex::new(Cell::default()));
+    let t0 = Instant::now();
+    let until = t0 + Duration::from_secs_f64(args.seconds);
+    let mut tasks = Vec::new();
+    for (i, id) in ids.iter().enumerate() {
+        let mut c = client.clone();
+        let (id, out) = (id.clone(), out.clone());
+        let (mean, std) = (mean.to_vec(), std.to_vec());
+        let (budget, iters) = (args.budget_ms, args.iterations);
+        tasks.push(tokio::spawn(async move {
+            let mut rng = ChaCha8Rng::seed_from_u64(1000 + i as u64);
+            let mut local = Cell::default();
+            while Instant::now() < until {
+                let obs: Vec<f32> = mean
+                    .iter()
+                    .zip(&std)
+                    .map(|(m, s)| m + s * (rng.random::<f32>() * 2.0 - 1.0))
+                    .collect();
+                let t = Instant::now();
+                let r = c
+                    .act(proto::ActRequest {
+                        episode_id: id.clone(),
+                        observation: obs,
+                        budget_ms: Some(budget),
+                        max_iterations: Some(iters),
+                        execute_actions: Some(1),
+                    })
+                    .await;
+                let dt = t.elapsed().as_secs_f64();
+                match r {
+                    Ok(a) => {
+                        let a = a.into_inner();
+                        let st = a.stats.unwrap_or_default();
+                        local.decisions += 1;
+                        local.iterations += st.iterations as u64;
+                        local.lat.push(dt);
+                        local.cut += st.budget_cut as usize;
+                        local.over += (dt > budget as f64 / 1e3) as usize;
+                    }
+                    Err(_) => local.errors += 1,
+                }
+            }
+            let mut o = out.lock().await;
+            o.decisions += local.decisions;
+            o.iterations += local.iterations;
+            o.lat.extend(local.lat);
+            o.cut += local.cut;
+            o.over += local.over;
+            o.errors += local.errors;
+        }));
+    }
+    for t in tasks {
+        t.await?;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    let after = handle.render();
+    let d = |name: &str| metric(&after, name) - metric(&before, name);
+    for id in ids {
+        let _ = c
+            .end_episode(proto::EndEpisodeRequest { episode_id: id })
+            .await;
+    }
+    let mut o = out.lock().await.clone();
+    o.secs = secs;
+    let passes = d(&format!("{}_count", m::BATCH_ROWS));
+    o.rows_per_pass = d(&format!("{}_sum", m::BATCH_ROWS)) / passes.max(1.0);
+    o.searches_per_pass = d(&format!("{}_sum", m::BATCH_REQUESTS)) / passes.max(1.0);
+    Ok(o)
+}
+
+#[tokio::main(flavor = "multi_thread", worker_threads = 2)]
+async fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let handle = m::install().context("metrics recorder")?;
+    let mut results = Vec::new();
+    for batching in [true, false] {
+        let backend = Backend::from_checkpoint(&args.checkpoint)?;
+        let norm = backend.normalizer.clone().context("checkpoint normalizer")?;
+        let mut cfg = ServerConfig {
+            checkpoint: Some(args.checkpoint.clone()),
+            listen: "127.0.0.1:0".parse()?,
+            ..ServerConfig::default()
+        };
+        cfg.executor.max_batch_rows = if batching { args.max_batch_rows } else { 0 };
+        cfg.executor.max_wait_us = if batching { args.max_wait_us } else { 0 };
+        cfg.limits.max_budget_ms = cfg.limits.max_budget_ms.max(args.budget_ms);
+        let running = server::spawn(cfg, backend).await?;
+        running.ready().await;
+        let ch = tonic::transport::Channel::from_shared(format!("http://{}", running.addr))?
+            .connect()
+            .await?;
+        let client = PlannerClient::new(ch);
+        let tag = if batching { "on" } else { "off" };
+        for &n in &args.episodes {
+            let c = cell(&client, n, &args, &norm.mean, &norm.std, &handle, tag).await?;
+            eprintln!(
+                "batching {tag:>3} episodes {n:>3}: {:.1} decisions/s",
+                c.decisions as f64 / c.secs
+            );
+            results.push((batching, n, c));
+        }
+        running.stop().await?;
+    }
+    println!(
+        "budget {} ms, iteration cap {}, {} s per cell, max_batch_rows {} (on) / 0 (off), max_wait {} us",
+        args.budget_ms, args.iterations, args.seconds, args.max_batch_rows, args.max_wait_us
+    );
+    println!("| batching | episodes | decisions/s | iterations/s | p50 ms | p99 ms | rows/pass | searches/pass | budget-cut | overrun | errors |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    for (b, n, c) in &results {
+        let dn = c.decisions.max(1) as f64;
+        println!(
+            "| {} | {} | {:.1} | {:.0} | {:.2} | {:.2} | {:.1} | {:.2} | {:.1}% | {:.2}% | {} |",
+            if *b { "on" } else { "off" },
+            n,
+            c.decisions as f64 / c.secs,
+            c.iterations as f64 / c.secs,
+            pct(&c.lat, 0.5) * 1e3,
+            pct(&c.lat, 0.99) * 1e3,
+            c.rows_per_pass,
+            c.searches_per_pass,
+            100.0 * c.cut as f64 / dn,
+            100.0 * c.over as f64 / dn,
+            c.errors
+        );
+    }
+    for &n in &args.episodes {
+        let get = |b: bool| {
+            results
+                .iter()
+                .find(|(bb, nn, _)| *bb == b && *nn == n)
+                .map(|(_, _, c)| (c.decisions as f64 / c.secs, c.iterations as f64 / c.secs))
+        };
+        if let (Some(on), Some(off)) = (get(true), get(false)) {
+            println!(
+                "episodes {n}: throughput ratio batching/no-batching = {:.2} (decisions), {:.2} (iterations)",
+                on.0 / off.0.max(1e-9),
+                on.1 / off.1.max(1e-9)
+            );
+        }
+    }
+    Ok(())
+}
