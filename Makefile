@@ -1,0 +1,35 @@
+# The two commands of the README: `make demo` and `make test`. Everything else is a helper.
+.PHONY: setup setup-train demo test lint rust-test py-test bench
+
+PY := .venv/bin/python
+
+setup:
+	bash scripts/setup.sh
+
+# The behaviour-policy training extra (torch + stable-baselines3).
+setup-train:
+	bash scripts/setup.sh --train
+
+# Starts the server with the shipped default model, runs a few stochastic-Hopper episodes from the
+# Python client, prints score and latency, and stops the server.
+demo: setup
+	cargo build --release -p lmap-server --bin lmap-server
+	$(PY) scripts/demo.py
+
+test: setup lint rust-test py-test
+
+lint:
+	cargo fmt --all -- --check
+	cargo clippy --all-targets -- -D warnings
+	$(PY) -m ruff check client-py tests scripts
+
+rust-test:
+	cargo test --all-targets
+
+# The Python suite and the end-to-end tests (they start the real server binary built above).
+py-test:
+	$(PY) -m pytest -q client-py/tests tests
+
+bench:
+	cargo bench -p lmap-models --bench models
+	cargo run --release -p lmap-server --bin lmap-bench -- planner

@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# One idempotent setup for a fresh machine of this kind (Debian 12, Rust, Python 3.11):
+#   - Debian packages: protoc (tonic codegen), HDF5 (dataset reading in Rust), pkg-config;
+#   - libtorch 2.13.0 CPU into .deps/libtorch (cargo finds it through .cargo/config.toml and the
+#     binaries through an rpath, so nothing needs exporting);
+#   - the Python virtual environment .venv with client-py and its dev tools.
+# A second run checks and does nothing (seconds). `--train` also installs the behaviour-policy
+# training extra (torch and stable-baselines3, about 3 GB).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+want_train=0
+for arg in "$@"; do
+  case "$arg" in
+    --train) want_train=1 ;;
+    *) echo "setup: unknown argument $arg (known: --train)" >&2; exit 2 ;;
+  esac
+done
+
+say() { echo "setup: $*"; }
+
+# 1. Debian packages.
+packages=(protobuf-compiler libhdf5-dev pkg-config)
+missing=()
+for p in "${packages[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  say "installing ${missing[*]}"
+  sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+# 2. libtorch.
+bash scripts/install_libtorch.sh .deps/libtorch
+
+# 3. Python environment (reinstalled only when client-py's pyproject changes).
+if [ ! -x .venv/bin/python ]; then
+  say "creating .venv"
+  python3 -m venv .venv
+  .venv/bin/python -m pip install -q --upgrade pip
+fi
+extras="dev"; [ "$want_train" -eq 1 ] && extras="dev,train"
+stamp=.venv/.lmap-client-stamp
+want_stamp="$(sha256sum client-py/pyproject.toml | cut -d' ' -f1) $extras"
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want_stamp" ]; then
+  say "installing client-py[$extras] into .venv"
+  .venv/bin/python -m pip install -q -e "client-py[$extras]"
+  echo "$want_stamp" > "$stamp"
+fi
+say "ready (libtorch $(cat .deps/libtorch/build-version), $(.venv/bin/python --version))"
