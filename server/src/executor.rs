@@ -20,7 +20,9 @@
 //!
 //! The soft deadline given to the search is the hard deadline less a safety margin learned from
 //! how far recent budget-cut searches overshot their soft deadline (p95 of the last 128, plus
-//! `min_margin_ms`), so that a search normally answers before its hard deadline.
+//! `min_margin_ms`; at most half of the call's budget), so that a search normally answers before
+//! its hard deadline. Only searches that iterated past the root count: the root expansion is
+//! never cut, so its time says nothing about the margin.
 //!
 //! Panics: every `poll` and every forward pass runs under `catch_unwind`; a panic fails only the
 //! requests involved (INTERNAL), and after a panic in the model the evaluator is rebuilt. If
@@ -165,7 +167,8 @@ impl Executor {
                 j,
                 ServeError::Unavailable("the planner thread is not running".into()),
             )),
-            Err(_) => unreachable_job(),
+            // submit only ever sends Msg::Act.
+            Err(_) => Ok(()),
         }
     }
 
@@ -187,11 +190,6 @@ impl Executor {
             let _ = h.join();
         }
     }
-}
-
-fn unreachable_job() -> Result<(), (Box<ActJob>, ServeError)> {
-    // try_send only ever carries Msg::Act here.
-    Ok(())
 }
 
 impl Drop for Executor {
@@ -419,11 +417,6 @@ impl Held {
         }
     }
 
-    fn job(&self) -> &ActJob {
-        // Held always holds its job until it is finished (and then dropped at once).
-        self.job.as_ref().unwrap_or_else(|| unreachable_held())
-    }
-
     fn deadline(&self) -> Instant {
         self.job.as_ref().map_or_else(Instant::now, |j| j.deadline)
     }
@@ -464,10 +457,6 @@ impl Held {
         let _ = job.reply.send(Ok(out.clone()));
         Some(out)
     }
-}
-
-fn unreachable_held() -> &'static ActJob {
-    panic!("Held used after its job finished")
 }
 
 impl Drop for Held {
@@ -620,10 +609,16 @@ impl Loop<'_> {
             return; // Drop puts the search back.
         }
         let now = Instant::now();
-        metrics::histogram!(m::QUEUE_SECONDS)
-            .record(now.saturating_duration_since(h.job().arrived).as_secs_f64());
-        let margin = self.margins.current();
+        metrics::histogram!(m::QUEUE_SECONDS).record(
+            now.saturating_duration_since(h.job.as_ref().map_or(now, |j| j.arrived))
+                .as_secs_f64(),
+        );
+        // The margin never takes more than half of the call's budget.
         let deadline = h.deadline();
+        let budget = h.job.as_ref().map_or(Duration::ZERO, |j| {
+            deadline.saturating_duration_since(j.arrived)
+        });
+        let margin = self.margins.current().min(budget / 2);
         h.soft = deadline.checked_sub(margin).unwrap_or(now).max(now);
         h.started = Some(now);
         let soft = h.soft;
@@ -704,7 +699,10 @@ impl Loop<'_> {
     fn done(&mut self, mut h: Held, d: Decision, hard_cut: bool) {
         let now = Instant::now();
         let (soft, hard) = (h.soft, h.deadline());
-        if d.stats.budget_cut && !hard_cut {
+        // Only searches that iterated past the (mandatory) root expansion tell how far a search
+        // runs past its soft deadline; a root-only search would feed its root time back into the
+        // margin and keep it high.
+        if d.stats.budget_cut && !hard_cut && d.stats.iterations >= 2 {
             self.margins.record(now.saturating_duration_since(soft));
         }
         if hard_cut {

@@ -397,7 +397,8 @@ async fn idle_episodes_expire_and_node_budget_evicts_the_least_recently_used() {
     let mut t = start(cfg).await;
     t.client.start_episode(start_req("old", 1)).await.unwrap();
     tokio::time::sleep(Duration::from_millis(1100)).await;
-    assert!(t.running.expire_now() >= 1);
+    // The reaper (every second) may have expired it already.
+    t.running.expire_now();
     let e = t.client.act(act_req("old", obs(0.0))).await.unwrap_err();
     assert_status(&e, Code::NotFound, "episode_id", Some("expired"));
 

@@ -178,7 +178,10 @@ async fn main() -> anyhow::Result<()> {
     let mut results = Vec::new();
     for batching in [true, false] {
         let backend = Backend::from_checkpoint(&args.checkpoint)?;
-        let norm = backend.normalizer.clone().context("checkpoint normalizer")?;
+        let norm = backend
+            .normalizer
+            .clone()
+            .context("checkpoint normalizer")?;
         let mut cfg = ServerConfig {
             checkpoint: Some(args.checkpoint.clone()),
             listen: "127.0.0.1:0".parse()?,
