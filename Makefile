@@ -24,7 +24,7 @@ lint:
 	$(PY) -m ruff check client-py tests scripts
 
 rust-test:
-	cargo test --all-targets
+	cargo test --workspace
 
 # The Python suite and the end-to-end tests (they start the real server binary built above).
 py-test:
