@@ -49,4 +49,19 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want_stamp" ]; then
   .venv/bin/python -m pip install -q -e "client-py[$extras]"
   echo "$want_stamp" > "$stamp"
 fi
+# >>> deploy tests (docker/, tests/test_deploy_*.py) >>>
+# Prometheus and promtool from Debian (the end-to-end scrape test and the config/rules checks), and
+# kubernetes-validate (Kubernetes JSON schemas shipped in the PyPI package) for the manifest test.
+# buildah and debootstrap are not installed here: only docker/build.sh needs them and installs them.
+if ! command -v prometheus >/dev/null || ! command -v promtool >/dev/null; then
+  say "installing prometheus (Debian)"
+  sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends prometheus >/dev/null
+fi
+if ! .venv/bin/python -c "import kubernetes_validate" 2>/dev/null; then
+  say "installing kubernetes-validate into .venv"
+  .venv/bin/python -m pip install -q "kubernetes-validate==1.37.0"
+fi
+# <<< deploy tests <<<
 say "ready (libtorch $(cat .deps/libtorch/build-version), $(.venv/bin/python --version))"
