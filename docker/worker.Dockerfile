@@ -22,7 +22,8 @@ COPY client-py /src/client-py
 RUN pip install /src/client-py grpcio-health-checking==1.86.0 \
  && rm -rf /src/client-py/build
 COPY docker/healthcheck.py /usr/local/bin/lmap-healthcheck
-RUN chmod 0755 /usr/local/bin/lmap-healthcheck \
+COPY docker/replicas.py /usr/local/bin/lmap-replicas
+RUN chmod 0755 /usr/local/bin/lmap-healthcheck /usr/local/bin/lmap-replicas \
  && python -c "import lmap_client, lmap_client.farm, grpc_health.v1.health_pb2"
 USER 10001:10001
 WORKDIR /home/lmap

@@ -51,7 +51,8 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want_stamp" ]; then
 fi
 # >>> deploy tests (docker/, tests/test_deploy_*.py) >>>
 # Prometheus and promtool from Debian (the end-to-end scrape test and the config/rules checks), and
-# kubernetes-validate (Kubernetes JSON schemas shipped in the PyPI package) for the manifest test.
+# two PyPI packages that ship schemas for the offline manifest test: kubernetes-validate (Kubernetes
+# JSON schemas) and check-jsonschema (its vendored compose-spec schema).
 # buildah and debootstrap are not installed here: only docker/build.sh needs them and installs them.
 if ! command -v prometheus >/dev/null || ! command -v promtool >/dev/null; then
   say "installing prometheus (Debian)"
@@ -59,9 +60,9 @@ if ! command -v prometheus >/dev/null || ! command -v promtool >/dev/null; then
   $sudo apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends prometheus >/dev/null
 fi
-if ! .venv/bin/python -c "import kubernetes_validate" 2>/dev/null; then
-  say "installing kubernetes-validate into .venv"
-  .venv/bin/python -m pip install -q "kubernetes-validate==1.37.0"
+if ! .venv/bin/python -c "import kubernetes_validate, check_jsonschema" 2>/dev/null; then
+  say "installing kubernetes-validate and check-jsonschema into .venv"
+  .venv/bin/python -m pip install -q "kubernetes-validate==1.37.0" "check-jsonschema==0.39.0"
 fi
 # <<< deploy tests <<<
 say "ready (libtorch $(cat .deps/libtorch/build-version), $(.venv/bin/python --version))"

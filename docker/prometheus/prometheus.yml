@@ -10,6 +10,6 @@ scrape_configs:
   - job_name: lmap
     metrics_path: /metrics
     static_configs:
-      - targets: ["server:9090"]
+      - targets: ["server-1:9090", "server-2:9090"]
         labels:
           service: lmap-server

@@ -1,0 +1,157 @@
+"""Shared helpers of the deployment tests (tests/test_deploy_*.py), plus tests of docker/healthcheck.py.
+
+The helpers start the real binaries: ``lmap-train`` makes a tiny synthetic point-mass checkpoint (obs 4,
+act 2) and ``lmap-server`` serves it on free loopback ports. Binaries: ``LMAP_SERVER_BIN`` /
+``LMAP_TRAIN_BIN``, else ``target/debug`` (built when missing), as in tests/test_server_e2e.py.
+Every process started here is stopped by the fixture that started it.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import grpc
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCKER = ROOT / "docker"
+sys.path.insert(0, str(ROOT / "client-py"))
+
+
+def load_healthcheck():
+    spec = importlib.util.spec_from_file_location("lmap_healthcheck", DOCKER / "healthcheck.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def binary(env_var: str, name: str, package: str) -> Path:
+    if os.environ.get(env_var):
+        return Path(os.environ[env_var])
+    path = ROOT / "target" / "debug" / name
+    if not path.exists():
+        subprocess.run(["cargo", "build", "-p", package, "--bin", name], cwd=ROOT, check=True, timeout=3600)
+    return path
+
+
+def require_tool(name: str) -> str:
+    """The path of a tool that scripts/setup.sh installs; a clear failure (not a skip) when absent."""
+    path = shutil.which(name)
+    if path is None:
+        pytest.fail(f"{name} is not installed: run `bash scripts/setup.sh` (its deploy-tests block installs "
+                    f"Debian's prometheus package, which has {name})", pytrace=False)
+    return path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_checkpoint(directory: Path) -> Path:
+    train = binary("LMAP_TRAIN_BIN", "lmap-train", "lmap-models")
+    data, ck = directory / "data.hdf5", directory / "pointmass"
+    quiet = dict(cwd=ROOT, check=True, timeout=600, stdout=subprocess.DEVNULL)
+    subprocess.run([str(train), "synth", "--out", str(data), "--steps", "3000"], **quiet)
+    subprocess.run([str(train), "vqvae", "--data", str(data), "--env", "synthetic/pointmass", "--out", str(ck),
+                    "--steps", "30", "--batch-size", "64", "--quiet"], **quiet)
+    subprocess.run([str(train), "prior", "--ckpt", str(ck), "--data", str(data), "--steps", "30",
+                    "--batch-size", "64", "--quiet"], **quiet)
+    return ck
+
+
+class Server:
+    """One lmap-server process on free loopback ports (gRPC + /metrics)."""
+
+    def __init__(self, checkpoint: Path, log: Path, *extra: str):
+        self.port, self.metrics_port = free_port(), free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        self.metrics_url = f"http://127.0.0.1:{self.metrics_port}/metrics"
+        self.log = log
+        args = [str(binary("LMAP_SERVER_BIN", "lmap-server", "lmap-server")), "--checkpoint", str(checkpoint),
+                "--listen", self.address, "--metrics-listen", f"127.0.0.1:{self.metrics_port}",
+                "--log-format", "json", "--session-ttl-s", "120", *extra]
+        with open(log, "wb") as f:
+            self.proc = subprocess.Popen(args, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
+                                         env=dict(os.environ, RUST_BACKTRACE="0"))
+
+    def wait_serving(self, timeout: float = 60.0) -> None:
+        hc = load_healthcheck()
+        deadline = time.monotonic() + timeout
+        while True:
+            assert self.proc.poll() is None, "lmap-server exited:\n" + self.log.read_text()
+            try:
+                if hc.check(self.address) == 1:
+                    return
+            except grpc.RpcError:
+                pass
+            assert time.monotonic() < deadline, "lmap-server did not become SERVING:\n" + self.log.read_text()
+            time.sleep(0.1)
+
+    def metrics(self) -> str:
+        return urllib.request.urlopen(self.metrics_url, timeout=5).read().decode()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def metric_sum(text: str, name: str, **labels: str) -> float:
+    """Sum of the samples of ``name`` (exact name) whose labels include ``labels``."""
+    total = 0.0
+    for line in text.splitlines():
+        if line.startswith("#") or not re.match(rf"{re.escape(name)}[{{ ]", line):
+            continue
+        if all(f'{k}="{v}"' in line for k, v in labels.items()):
+            total += float(line.rsplit(" ", 1)[1])
+    return total
+
+
+def exposed_families(text: str) -> set[str]:
+    """Metric family names on a /metrics page (histogram series folded into their family)."""
+    names = set()
+    for line in text.splitlines():
+        if line.startswith("#") or not line.strip():
+            continue
+        name = re.match(r"[a-zA-Z_:][a-zA-Z0-9_:]*", line).group(0)
+        names.add(name)
+        for suffix in ("_bucket", "_sum", "_count"):
+            if name.endswith(suffix):
+                names.add(name[: -len(suffix)])
+    return names
+
+
+# ------------------------------------------------------------------------------ docker/healthcheck.py
+
+
+def test_healthcheck_local_address_reads_lmap_listen():
+    hc = load_healthcheck()
+    assert hc.local_address("") == "127.0.0.1:50051"
+    assert hc.local_address("0.0.0.0:50051") == "127.0.0.1:50051"
+    assert hc.local_address("[::]:7000") == "127.0.0.1:7000"
+    assert hc.local_address("10.1.2.3:9") == "10.1.2.3:9"
+    assert hc._encode_request("lmap.v1.Planner") == b"\x0a\x0flmap.v1.Planner"
+    assert hc._decode_status(b"\x08\x01") == 1 and hc._decode_status(b"") == 0
+
+
+def test_healthcheck_fails_cleanly_when_nothing_listens():
+    port = free_port()  # nothing listens there
+    out = subprocess.run([sys.executable, str(DOCKER / "healthcheck.py"), "--timeout", "0.5", f"127.0.0.1:{port}"],
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 1, out
+    assert f"127.0.0.1:{port}" in out.stderr
