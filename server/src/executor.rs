@@ -15,8 +15,10 @@
 //! full), start them, drop the jobs whose caller went away (the reply channel is closed: the
 //! decision is aborted and the search goes back to its session) and cut those past their hard
 //! deadline (best decision so far, or DEADLINE_EXCEEDED when the root is not expanded yet), then
-//! run one merged forward pass per request kind and hand each search its rows. A single request
-//! larger than `max_batch_rows` runs alone (the model chunks it itself).
+//! run one merged forward pass per request kind and hand each search its rows. A pass holds at most
+//! `max_batch_rows` rows: a larger request is served in slices over several loops, earliest
+//! deadline first, so that one search's big pre-construction level never holds back another
+//! search's root; its rows are collected until the request is complete.
 //!
 //! The soft deadline given to the search is the hard deadline less a safety margin learned from
 //! how far recent budget-cut searches overshot their soft deadline (p95 of the last 128, plus
@@ -398,6 +400,9 @@ struct Held {
     started: Option<Instant>,
     soft: Instant,
     pending: Option<ModelRequest>,
+    /// Rows of `pending` already evaluated, and their responses in order.
+    done_rows: usize,
+    parts: Vec<ModelResponse>,
     batches: u32,
     max_rows: u32,
     rows: u64,
@@ -411,6 +416,8 @@ impl Held {
             started: None,
             soft,
             pending: None,
+            done_rows: 0,
+            parts: Vec::new(),
             batches: 0,
             max_rows: 0,
             rows: 0,
@@ -596,7 +603,7 @@ impl Loop<'_> {
         let mut rows: BTreeMap<RequestKind, usize> = BTreeMap::new();
         for h in &self.active {
             if let Some(r) = &h.pending {
-                *rows.entry(r.kind()).or_default() += r.rows(self.spec.obs_dim);
+                *rows.entry(r.kind()).or_default() += r.rows(self.spec.obs_dim) - h.done_rows;
             }
         }
         rows.values().copied().max().unwrap_or(0)
@@ -741,46 +748,78 @@ impl Loop<'_> {
         let mut deliveries: Vec<(usize, Result<ModelResponse, ServeError>)> = Vec::new();
         for (kind, mut idx) in by_kind {
             idx.sort_by_key(|&i| self.active[i].deadline());
-            let groups: Vec<Vec<usize>> = if max_rows == 0 {
-                idx.into_iter().map(|i| vec![i]).collect()
-            } else {
-                let mut take = Vec::new();
-                let mut rows = 0;
-                for i in idx {
+            // (active index, row range of its pending request) in this pass.
+            let mut group: Vec<(usize, std::ops::Range<usize>)> = Vec::new();
+            if max_rows == 0 {
+                // No batching: the earliest request alone, whole.
+                if let Some(&i) = idx.first() {
                     let r = self.active[i].pending.as_ref().map_or(0, |p| p.rows(o));
-                    if !take.is_empty() && rows + r > max_rows {
+                    group.push((i, 0..r));
+                }
+            } else {
+                let mut room = max_rows;
+                for i in idx {
+                    if room == 0 {
                         break;
                     }
-                    rows += r;
-                    take.push(i);
+                    let h = &self.active[i];
+                    let r = h.pending.as_ref().map_or(0, |p| p.rows(o));
+                    let take = (r - h.done_rows).min(room);
+                    room -= take;
+                    group.push((i, h.done_rows..h.done_rows + take));
                 }
-                vec![take]
-            };
-            for group in groups {
-                let parts: Vec<ModelRequest> = group
-                    .iter()
-                    .filter_map(|&i| self.active[i].pending.take())
-                    .collect();
-                let rows: Vec<usize> = parts.iter().map(|p| p.rows(o)).collect();
-                let total: usize = rows.iter().sum();
-                let result = self.forward(ev, kind, &parts, total);
-                match result.and_then(|r| {
-                    r.split(&self.spec, &rows)
-                        .map_err(|e| ServeError::Internal(e.to_string()))
-                }) {
-                    Ok(split) => {
-                        for (&i, part) in group.iter().zip(split) {
-                            let h = &mut self.active[i];
-                            h.batches += 1;
-                            h.max_rows = h.max_rows.max(total as u32);
-                            h.rows += total as u64;
-                            deliveries.push((i, Ok(part)));
+            }
+            let parts: Vec<ModelRequest> = group
+                .iter()
+                .filter_map(|(i, range)| {
+                    let p = self.active[*i].pending.as_ref()?;
+                    Some(if range.start == 0 && range.end == p.rows(o) {
+                        p.clone()
+                    } else {
+                        p.slice(o, range.clone())
+                    })
+                })
+                .collect();
+            let rows: Vec<usize> = group.iter().map(|(_, r)| r.len()).collect();
+            let total: usize = rows.iter().sum();
+            let result = self.forward(ev, kind, &parts, total);
+            match result.and_then(|r| {
+                r.split(&self.spec, &rows)
+                    .map_err(|e| ServeError::Internal(e.to_string()))
+            }) {
+                Ok(split) => {
+                    for ((i, range), part) in group.iter().zip(split) {
+                        let h = &mut self.active[*i];
+                        h.batches += 1;
+                        h.max_rows = h.max_rows.max(total as u32);
+                        h.rows += total as u64;
+                        h.done_rows = range.end;
+                        h.parts.push(part);
+                        let complete = h.pending.as_ref().is_some_and(|p| h.done_rows >= p.rows(o));
+                        if complete {
+                            h.pending = None;
+                            h.done_rows = 0;
+                            let parts = std::mem::take(&mut h.parts);
+                            let whole = if parts.len() == 1 {
+                                parts
+                                    .into_iter()
+                                    .next()
+                                    .ok_or_else(|| ServeError::Internal("no response".into()))
+                            } else {
+                                ModelResponse::concat(parts)
+                                    .map_err(|e| ServeError::Internal(e.to_string()))
+                            };
+                            deliveries.push((*i, whole));
                         }
                     }
-                    Err(e) => {
-                        for &i in &group {
-                            deliveries.push((i, Err(e.clone())));
-                        }
+                }
+                Err(e) => {
+                    for (i, _) in &group {
+                        let h = &mut self.active[*i];
+                        h.pending = None;
+                        h.done_rows = 0;
+                        h.parts.clear();
+                        deliveries.push((*i, Err(e.clone())));
                     }
                 }
             }

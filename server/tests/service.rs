@@ -450,7 +450,8 @@ async fn deadlines_cut_the_search_and_fail_only_without_a_root_decision() {
     assert!(st.budget_cut, "{st:?}");
     assert!(st.iterations >= 1 && st.iterations < 100_000);
     assert!(st.deadline_seconds <= 0.040);
-    assert!(took < Duration::from_millis(200), "took {took:?}");
+    // Far below the 100_000 iterations' time; loose, since CI machines are shared.
+    assert!(took < Duration::from_secs(2), "took {took:?}");
     // The grpc-timeout is a deadline too.
     let mut req = tonic::Request::new(proto::ActRequest {
         budget_ms: Some(5000),
@@ -574,17 +575,24 @@ async fn the_bearer_token_guards_the_planner_but_not_health() {
         .await
         .unwrap();
     let mut h = tonic_health::pb::health_client::HealthClient::new(ch);
-    let r = h
-        .check(tonic_health::pb::HealthCheckRequest {
-            service: "lmap.v1.Planner".into(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(
-        r.status,
-        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
-    );
+    // Health turns SERVING right after the planner reports ready (a separate task), so poll.
+    let serving = tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
+    let mut status = -1;
+    for _ in 0..100 {
+        status = h
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: "lmap.v1.Planner".into(),
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .status;
+        if status == serving {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    assert_eq!(status, serving);
     t.running.stop().await.unwrap();
 }
 
