@@ -84,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 status = check(addr, args.service, args.timeout)
             except Exception as e:  # noqa: BLE001  (grpc.RpcError, or grpc missing: both mean "not healthy")
-                bad.append(f"{addr}: {type(e).__name__}: {getattr(e, 'details', lambda: e)()}")
+                details = e.details() if callable(getattr(e, "details", None)) else str(e)
+                bad.append(f"{addr}: {type(e).__name__}: {details}")
                 continue
             if status != 1:
                 bad.append(f"{addr}: {STATUS_NAMES.get(status, status)}")

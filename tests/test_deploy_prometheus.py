@@ -23,11 +23,12 @@ import subprocess
 import time
 import urllib.parse
 import urllib.request
-from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from lmap_client.client import PlannerClient
+from lmap_client.errors import DeadlineExceeded, InvalidArgument
 from test_deploy_support import (
     DOCKER,
     ROOT,
@@ -39,9 +40,6 @@ from test_deploy_support import (
     require_tool,
 )
 
-from lmap_client.client import PlannerClient
-from lmap_client.errors import DeadlineExceeded, InvalidArgument
-
 RULES = DOCKER / "prometheus" / "alerts.yml"
 DASHBOARD = DOCKER / "grafana" / "dashboards" / "lmap.json"
 # Counters of events no client can provoke; they appear on /metrics at the first event.
@@ -50,7 +48,8 @@ PROMQL_WORDS = {"le", "instance", "job", "up"}
 
 
 def _promtool(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([require_tool("promtool"), *args], capture_output=True, text=True, timeout=60)
+    return subprocess.run([require_tool("promtool"), *args], capture_output=True, text=True, timeout=60,
+                          check=False)
 
 
 def used_metric_names() -> dict[str, set[str]]:
@@ -111,7 +110,7 @@ def test_rules_cover_the_required_alerts():
 
 def test_used_metric_names_are_documented():
     doc = (ROOT / "server" / "src" / "metrics.rs").read_text()
-    documented = set(re.findall(r"^//! \| `(lmap_[a-z0-9_]+)`", doc, flags=re.M))
+    documented = set(re.findall(r"^//! \| `(lmap_[a-z0-9_]+)`", doc, flags=re.MULTILINE))
     assert len(documented) > 20, "the doc table of server/src/metrics.rs moved?"
     for where, names in used_metric_names().items():
         assert names <= documented, f"{where} uses undocumented metrics: {sorted(names - documented)}"

@@ -61,12 +61,11 @@ def free_port() -> int:
 def make_checkpoint(directory: Path) -> Path:
     train = binary("LMAP_TRAIN_BIN", "lmap-train", "lmap-models")
     data, ck = directory / "data.hdf5", directory / "pointmass"
-    quiet = dict(cwd=ROOT, check=True, timeout=600, stdout=subprocess.DEVNULL)
-    subprocess.run([str(train), "synth", "--out", str(data), "--steps", "3000"], **quiet)
-    subprocess.run([str(train), "vqvae", "--data", str(data), "--env", "synthetic/pointmass", "--out", str(ck),
-                    "--steps", "30", "--batch-size", "64", "--quiet"], **quiet)
-    subprocess.run([str(train), "prior", "--ckpt", str(ck), "--data", str(data), "--steps", "30",
-                    "--batch-size", "64", "--quiet"], **quiet)
+    for args in (["synth", "--out", str(data), "--steps", "3000"],
+                 ["vqvae", "--data", str(data), "--env", "synthetic/pointmass", "--out", str(ck),
+                  "--steps", "30", "--batch-size", "64", "--quiet"],
+                 ["prior", "--ckpt", str(ck), "--data", str(data), "--steps", "30", "--batch-size", "64", "--quiet"]):
+        subprocess.run([str(train), *args], cwd=ROOT, check=True, timeout=600, stdout=subprocess.DEVNULL)
     return ck
 
 
@@ -152,6 +151,6 @@ def test_healthcheck_local_address_reads_lmap_listen():
 def test_healthcheck_fails_cleanly_when_nothing_listens():
     port = free_port()  # nothing listens there
     out = subprocess.run([sys.executable, str(DOCKER / "healthcheck.py"), "--timeout", "0.5", f"127.0.0.1:{port}"],
-                         capture_output=True, text=True, timeout=30)
+                         capture_output=True, text=True, timeout=30, check=False)
     assert out.returncode == 1, out
     assert f"127.0.0.1:{port}" in out.stderr
