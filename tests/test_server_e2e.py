@@ -18,7 +18,6 @@ import re
 import signal
 import socket
 import subprocess
-import sys
 import time
 import urllib.request
 from pathlib import Path
@@ -26,12 +25,10 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
+from lmap_client.client import PlannerClient
+from lmap_client.errors import EpisodeNotFound, InvalidArgument
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "client-py"))
-
-from lmap_client.client import PlannerClient  # noqa: E402
-from lmap_client.errors import EpisodeNotFound, InvalidArgument  # noqa: E402
 
 
 def _binary(env_var: str, name: str, package: str) -> Path:
@@ -74,12 +71,13 @@ def checkpoint(tmp_path_factory) -> Path:
     train = _binary("LMAP_TRAIN_BIN", "lmap-train", "lmap-models")
     d = tmp_path_factory.mktemp("ckpt")
     data, ck = d / "data.hdf5", d / "pointmass"
-    quiet = dict(cwd=ROOT, check=True, timeout=600, stdout=subprocess.DEVNULL)
-    subprocess.run([str(train), "synth", "--out", str(data), "--steps", "3000"], **quiet)
-    subprocess.run([str(train), "vqvae", "--data", str(data), "--env", "synthetic/pointmass", "--out", str(ck),
-                    "--steps", "30", "--batch-size", "64", "--quiet"], **quiet)
-    subprocess.run([str(train), "prior", "--ckpt", str(ck), "--data", str(data), "--steps", "30",
-                    "--batch-size", "64", "--quiet"], **quiet)
+    def run(*args: str) -> None:
+        subprocess.run([str(train), *args], cwd=ROOT, check=True, timeout=600, stdout=subprocess.DEVNULL)
+
+    run("synth", "--out", str(data), "--steps", "3000")
+    run("vqvae", "--data", str(data), "--env", "synthetic/pointmass", "--out", str(ck),
+        "--steps", "30", "--batch-size", "64", "--quiet")
+    run("prior", "--ckpt", str(ck), "--data", str(data), "--steps", "30", "--batch-size", "64", "--quiet")
     return ck
 
 
@@ -145,10 +143,9 @@ def test_real_server_plans_reports_metrics_and_drains_on_sigterm(server):
         assert (e.value.field, e.value.reason) == ("episode_id", "unknown")
         acts += 1
         # The same calls over one ActStream.
-        with client.stream() as stream:
-            with stream.episode(seed=4, budget_ms=300) as ep:
-                for _ in range(3):
-                    assert ep.act(np.zeros(4, dtype=np.float32)).shape == (2,)
+        with client.stream() as stream, stream.episode(seed=4, budget_ms=300) as ep:
+            for _ in range(3):
+                assert ep.act(np.zeros(4, dtype=np.float32)).shape == (2,)
 
     text = urllib.request.urlopen(server["metrics"], timeout=5).read().decode()
     assert _metric(text, "lmap_requests_total", rpc="Act", code="OK") == 15
