@@ -146,6 +146,18 @@ fn describe() {
     describe_gauge!(SESSIONS_ACTIVE, "Open episodes");
     describe_counter!(SESSIONS_CLOSED, "Episodes closed by reason");
     describe_gauge!(TREE_NODES_TOTAL, "Nodes of all trees");
+    // Counters of rare events exist from the start at 0, so that rates and alerts over them
+    // have a series before the first event.
+    metrics::counter!(EXECUTOR_RESTARTS).absolute(0);
+    for place in ["search", "model"] {
+        metrics::counter!(PANICS, "where" => place).absolute(0);
+    }
+    for outcome in ["cut", "late", "no_decision"] {
+        metrics::counter!(DEADLINE_OVERRUNS, "outcome" => outcome).absolute(0);
+    }
+    for stage in ["queued", "search"] {
+        metrics::counter!(CANCELLED, "stage" => stage).absolute(0);
+    }
 }
 
 /// Serves `GET /metrics` (Prometheus text) on `listener` until the task is dropped; also runs
