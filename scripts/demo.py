@@ -46,7 +46,7 @@ def main() -> None:
     parser.add_argument("--server-bin", default=str(ROOT / "target/release/lmap-server"))
     parser.add_argument("--env", default="lmap/HopperModNoise-v0")
     parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--workers", type=int, default=3, help="episodes run concurrently (batched by the server)")
+    parser.add_argument("--workers", type=int, default=2, help="episodes run concurrently (batched by the server)")
     parser.add_argument("--budget-ms", type=int, default=100, help="time budget of each decision")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()

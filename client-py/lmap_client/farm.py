@@ -41,10 +41,12 @@ from . import scores
 CSV_COLUMNS = [
     "episode", "env_seed", "planner_seed", "policy", "return", "normalized_score", "length", "terminated",
     "truncated", "decisions", "latency_p50_ms", "latency_p99_ms", "latency_mean_ms", "iterations_mean",
-    "budget_cut_frac", "expected_return_mean", "replica", "episode_id", "worker", "wall_s", "error",
+    "budget_cut_frac", "expected_return_mean", "deadline_retries", "replica", "episode_id", "worker", "wall_s",
+    "error",
 ]
 # Columns that vary from run to run (timing, placement); everything else is a function of (seed, k).
-NONDETERMINISTIC_COLUMNS = {"latency_p50_ms", "latency_p99_ms", "latency_mean_ms", "worker", "wall_s", "episode_id"}
+NONDETERMINISTIC_COLUMNS = {"latency_p50_ms", "latency_p99_ms", "latency_mean_ms", "worker", "wall_s", "episode_id",
+                            "deadline_retries"}
 
 
 def planner_seed(env_seed: int) -> int:
@@ -131,6 +133,9 @@ class _ActorPolicy(_RandomPolicy):
 
 class _LmapPolicy:
     name = "lmap"
+    # DEADLINE_EXCEEDED means the server made no decision and left the episode untouched, so the
+    # same Act can be asked again; a starved machine (workers starting up) can cause it once.
+    DEADLINE_RETRIES = 2
 
     def __init__(self, cfg: FarmConfig, env: gym.Env):
         from .client import PlannerClient
@@ -159,12 +164,22 @@ class _LmapPolicy:
         return {"planner_seed": self.ep.seed, "episode_id": self.ep.id, "replica": self.ep.replica}
 
     def decide(self, obs):
-        self.ep.act(obs)
+        from .errors import DeadlineExceeded
+
+        retries = 0
+        while True:
+            try:
+                self.ep.act(obs)
+                break
+            except DeadlineExceeded:
+                if retries == self.DEADLINE_RETRIES:
+                    raise
+                retries += 1
         last = self.ep.last
         k = max(1, min(self.cfg.execute_actions, last.macro.shape[0]))
         actions = last.macro[:k] if self.cfg.execute_actions > 1 else last.action[None, :]
         return actions, {"iterations": last.stats.iterations, "budget_cut": last.stats.budget_cut,
-                         "expected_return": last.expected_return}
+                         "expected_return": last.expected_return, "deadline_retries": retries}
 
     def end(self) -> None:
         if self.ep is not None:
@@ -249,6 +264,7 @@ class EpisodeWorker:
             row["iterations_mean"] = float(np.mean(its))
             row["budget_cut_frac"] = float(np.mean([i["budget_cut"] for i in infos]))
             row["expected_return_mean"] = float(np.mean([i["expected_return"] for i in infos]))
+            row["deadline_retries"] = int(sum(i["deadline_retries"] for i in infos))
         row["_latencies_ms"] = latencies
         row["_iterations"] = its
         return row

@@ -209,3 +209,49 @@ def test_ray_local_cluster():
     res = evaluate(cfg, ray_address="local", progress=False)
     local = evaluate(FarmConfig(env_id=ENV, policy="random", episodes=4, workers=1, seed=5), progress=False)
     assert _deterministic(res.rows) == _deterministic(local.rows)
+
+
+class _FlakyEpisode:
+    """An episode whose first `failures` Acts find the server too busy to decide."""
+
+    def __init__(self, failures: int):
+        import grpc
+
+        from lmap_client.errors import make_error
+
+        self.failures, self.calls, self.last = failures, 0, None
+        self.error = make_error(grpc.StatusCode.DEADLINE_EXCEEDED, "budget_ms: no decision", "budget_ms")
+
+    def act(self, obs):
+        from types import SimpleNamespace
+
+        self.calls += 1
+        if self.calls <= self.failures:
+            raise self.error
+        stats = SimpleNamespace(iterations=3, budget_cut=False)
+        self.last = SimpleNamespace(macro=np.zeros((3, 2), np.float32), action=np.ones(2, np.float32), stats=stats,
+                                    expected_return=0.5)
+        return self.last.action
+
+
+@pytest.mark.parametrize("failures", [1, 2])
+def test_lmap_policy_asks_again_when_no_decision_was_made(failures):
+    from lmap_client.farm import FarmConfig, _LmapPolicy
+
+    policy = _LmapPolicy.__new__(_LmapPolicy)
+    policy.cfg = FarmConfig(env_id="lmap/CurrencyExchange-v0", policy="lmap", servers=["127.0.0.1:1"])
+    policy.ep = _FlakyEpisode(failures)
+    actions, info = policy.decide(np.zeros(3))
+    assert info["deadline_retries"] == failures and policy.ep.calls == failures + 1
+    assert actions.shape == (1, 2)
+
+
+def test_lmap_policy_gives_up_after_its_retries():
+    from lmap_client.errors import DeadlineExceeded
+    from lmap_client.farm import FarmConfig, _LmapPolicy
+
+    policy = _LmapPolicy.__new__(_LmapPolicy)
+    policy.cfg = FarmConfig(env_id="lmap/CurrencyExchange-v0", policy="lmap", servers=["127.0.0.1:1"])
+    policy.ep = _FlakyEpisode(_LmapPolicy.DEADLINE_RETRIES + 1)
+    with pytest.raises(DeadlineExceeded):
+        policy.decide(np.zeros(3))
