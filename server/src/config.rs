@@ -135,6 +135,11 @@ pub struct ExecutorConfig {
     pub min_margin_ms: f64,
     /// Run one forward pass per request kind and batch-size bucket before reporting SERVING.
     pub warmup: bool,
+    /// libtorch intra-op threads of the planner thread. One: two spinning OpenMP threads on
+    /// two shared cores are many times slower than one.
+    pub intra_op_threads: u32,
+    /// Inference precision, "f32" or "bf16"; unset: the checkpoint manifest's.
+    pub precision: Option<String>,
 }
 
 impl Default for ExecutorConfig {
@@ -145,6 +150,8 @@ impl Default for ExecutorConfig {
             queue_capacity: 4096,
             min_margin_ms: 0.5,
             warmup: true,
+            intra_op_threads: 1,
+            precision: None,
         }
     }
 }
@@ -322,6 +329,12 @@ pub struct Args {
     /// Acts queued for the planner thread at most [default: 4096].
     #[arg(long, env = "LMAP_QUEUE_CAPACITY")]
     pub queue_capacity: Option<u32>,
+    /// libtorch intra-op threads of the planner thread [default: 1].
+    #[arg(long, env = "LMAP_INTRA_OP_THREADS")]
+    pub intra_op_threads: Option<u32>,
+    /// Inference precision, f32 or bf16 [default: the checkpoint manifest's].
+    #[arg(long, env = "LMAP_PRECISION")]
+    pub precision: Option<String>,
     /// Skip the warm-up forward passes.
     #[arg(long, env = "LMAP_NO_WARMUP")]
     pub no_warmup: bool,
@@ -399,7 +412,11 @@ impl ServerConfig {
             max_batch_rows => executor.max_batch_rows,
             max_wait_us => executor.max_wait_us,
             queue_capacity => executor.queue_capacity,
+            intra_op_threads => executor.intra_op_threads,
         );
+        if a.precision.is_some() {
+            self.executor.precision = a.precision.clone();
+        }
         if a.checkpoint.is_some() {
             self.checkpoint = a.checkpoint.clone();
         }
@@ -429,6 +446,15 @@ impl ServerConfig {
 
     /// Range checks of every option that the planner does not check itself.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        let x = &self.executor;
+        if !(1..=64).contains(&x.intra_op_threads) {
+            return Err(invalid("executor.intra_op_threads", "must lie in 1..=64"));
+        }
+        if let Some(p) = &x.precision {
+            if lmap_models::inference::Precision::parse(p).is_err() {
+                return Err(invalid("executor.precision", "must be f32 or bf16"));
+            }
+        }
         let l = &self.limits;
         if l.min_budget_ms == 0 {
             return Err(invalid("limits.min_budget_ms", "must be at least 1"));

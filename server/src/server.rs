@@ -59,8 +59,17 @@ pub enum ServerError {
 
 impl Backend {
     /// Loads a checkpoint directory (validated against its manifest) for CPU inference with one
-    /// intra-op thread.
+    /// intra-op thread at the manifest's precision.
     pub fn from_checkpoint(dir: &Path) -> Result<Backend, ServerError> {
+        Self::from_checkpoint_with(dir, &crate::config::ExecutorConfig::default())
+    }
+
+    /// As [`Backend::from_checkpoint`], with the executor's threads and precision.
+    pub fn from_checkpoint_with(
+        dir: &Path,
+        exec: &crate::config::ExecutorConfig,
+    ) -> Result<Backend, ServerError> {
+        use lmap_models::inference::{InferenceOptions, Precision};
         use lmap_models::{Checkpoint, InferenceModel};
         let err = |e: lmap_models::ModelError| ServerError::Checkpoint {
             path: dir.display().to_string(),
@@ -94,26 +103,36 @@ impl Backend {
             .file_name()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_else(|| man.env.env_id.clone());
+        let precision = match &exec.precision {
+            Some(p) => Precision::parse(p).map_err(err)?,
+            None => man.precision,
+        };
+        let threads = exec.intra_op_threads.max(1) as usize;
         let identity = ModelIdentity {
             env_id: man.env.env_id.clone(),
             name,
             digest,
-            precision: "f32".into(),
+            precision: precision.name().into(),
         };
         let path = dir.to_path_buf();
         let mut first = Some(ckpt);
         let factory: EvaluatorFactory = Box::new(move || {
-            // One intra-op thread (toolchain.md §2); it is a per-thread setting.
-            lmap_models::set_threads(1);
+            // A per-thread setting of libtorch, so it is made on the planner thread.
+            lmap_models::set_threads(threads);
             let ckpt = match first.take() {
                 Some(c) => c,
                 None => Checkpoint::load(&path, tch::Device::Cpu).map_err(|e| e.to_string())?,
             };
             let _guard = tch::no_grad_guard();
-            Ok(
-                Box::new(crate::model::ModelEvaluator::new(InferenceModel::new(ckpt)))
-                    as Box<dyn Evaluator>,
-            )
+            Ok(Box::new(crate::model::ModelEvaluator::new(
+                InferenceModel::with_options(
+                    ckpt,
+                    InferenceOptions {
+                        precision,
+                        ..Default::default()
+                    },
+                ),
+            )) as Box<dyn Evaluator>)
         });
         Ok(Backend {
             spec,

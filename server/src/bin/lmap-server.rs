@@ -49,7 +49,7 @@ async fn shutdown_signal() {
 async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
     let dir = cfg.checkpoint.clone().context("checkpoint is required")?;
     tracing::info!(config = ?cfg, "effective configuration");
-    let backend = Backend::from_checkpoint(&dir)?;
+    let backend = Backend::from_checkpoint_with(&dir, &cfg.executor)?;
     tracing::info!(
         env_id = %backend.identity.env_id,
         digest = %backend.identity.digest,
