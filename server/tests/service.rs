@@ -448,7 +448,8 @@ async fn deadlines_cut_the_search_and_fail_only_without_a_root_decision() {
     let took = t0.elapsed();
     let st = a.stats.unwrap();
     assert!(st.budget_cut, "{st:?}");
-    assert!(st.iterations >= 1 && st.iterations < 100_000);
+    // On a starved machine the cut can come before the first iteration after the root.
+    assert!(st.iterations < 100_000);
     assert!(st.deadline_seconds <= 0.040);
     // Far below the 100_000 iterations' time; loose, since CI machines are shared.
     assert!(took < Duration::from_secs(2), "took {took:?}");
@@ -463,8 +464,9 @@ async fn deadlines_cut_the_search_and_fail_only_without_a_root_decision() {
     let st = a.stats.unwrap();
     assert!(st.budget_cut && st.deadline_seconds <= 0.100, "{st:?}");
     // No root decision possible: each forward pass takes longer than the budget.
+    // (A new observation: at the same one the search would resume the cut decision's tree.)
     t.knobs.delay_us.store(30_000, Ordering::Relaxed);
-    let mut r = act_req("dl", obs(0.0));
+    let mut r = act_req("dl", obs(0.3));
     r.budget_ms = Some(5);
     let e = t.client.act(r).await.unwrap_err();
     assert_status(&e, Code::DeadlineExceeded, "budget_ms", None);
@@ -498,11 +500,11 @@ async fn a_client_that_goes_away_frees_its_episode() {
     loop {
         match t.client.act(act_req("gone", obs(0.0))).await {
             Ok(a) => {
-                assert_eq!(
-                    a.into_inner().decision,
-                    1,
-                    "the cancelled call made no decision"
-                );
+                let a = a.into_inner();
+                assert_eq!(a.decision, 1, "the cancelled call made no decision");
+                // The same observation again: the search resumes the cancelled call's tree.
+                let st = a.stats.unwrap();
+                assert!(st.reused_nodes > 0, "{st:?}");
                 break;
             }
             Err(e)

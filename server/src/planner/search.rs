@@ -113,6 +113,8 @@ pub struct SearchStats {
     pub reused_nodes: u32,
     /// Cached decode tables carried over from the previous tree.
     pub reused_tables: u32,
+    /// The decision resumed the tree of an aborted one at the same observation.
+    pub resumed: bool,
 }
 
 /// The answer of one decision.
@@ -475,6 +477,8 @@ pub struct EpisodeSearch {
     /// When the outstanding request was issued.
     awaiting: Option<Instant>,
     ctx: Option<Ctx>,
+    /// The tree is what an aborted decision built: a decision at the same observation resumes it.
+    resumable: bool,
 }
 
 impl std::fmt::Debug for EpisodeSearch {
@@ -523,6 +527,7 @@ impl EpisodeSearch {
             tables: TableStore::new(n_out, spec.macro_width()),
             tree: None,
             last_choice: None,
+            resumable: false,
             phase: Phase::Idle,
             awaiting: None,
             ctx: None,
@@ -632,10 +637,17 @@ impl EpisodeSearch {
             self.ctx = Some(ctx);
             return Ok(());
         }
-        let rerooted = self.config.warm_trees
+        let resumed = std::mem::take(&mut self.resumable) && self.root_state_is(obs);
+        if resumed {
+            ctx.stats.resumed = true;
+            ctx.stats.reused_nodes = self.nodes() as u32;
+            ctx.stats.reused_tables = self.tables.len() as u32;
+        }
+        let rerooted = !resumed
+            && self.config.warm_trees
             && executed_actions == self.spec.macro_len
             && self.try_reroot(obs, &mut ctx.stats);
-        if !rerooted {
+        if !resumed && !rerooted {
             self.states = StateStore::new(self.spec.obs_dim);
             self.tables = TableStore::new(
                 self.config.outcome_samples as usize,
@@ -661,14 +673,43 @@ impl EpisodeSearch {
         Ok(())
     }
 
-    /// Drops the decision in progress (e.g. the caller gave up waiting for the model). The tree
-    /// is discarded: the next decision starts cold.
+    /// Drops the decision in progress (e.g. the caller gave up waiting). The tree keeps what the
+    /// search built, with the virtual loss of selections still in flight undone: a decision at
+    /// the same observation resumes it (a client that retries after a timeout loses no work);
+    /// any other observation starts cold.
     pub fn abort_decision(&mut self) {
+        let phase = std::mem::take(&mut self.phase);
+        let mut keep = self.tree.is_some() && !matches!(phase, Phase::NoSearch(_));
+        if let Phase::Search(round) = &phase {
+            for job in &round.jobs {
+                keep &= self.set_vl(&job.path, false).is_ok();
+            }
+        }
+        self.awaiting = None;
+        self.ctx = None;
+        self.last_choice = None;
+        self.resumable = keep;
+        if !keep {
+            self.discard();
+        }
+    }
+
+    /// Forgets the tree (after an error, whose tree may be half-updated).
+    fn discard(&mut self) {
         self.phase = Phase::Idle;
         self.awaiting = None;
         self.ctx = None;
         self.tree = None;
         self.last_choice = None;
+        self.resumable = false;
+    }
+
+    /// The tree's root state is exactly `obs`.
+    fn root_state_is(&self, obs: &[f32]) -> bool {
+        self.tree.as_ref().is_some_and(|t| {
+            let s = self.states.get(t.decisions[t.root as usize].state);
+            s.len() == obs.len() && s.iter().zip(obs).all(|(a, b)| a.to_bits() == b.to_bits())
+        })
     }
 
     /// The decision the search would return now (the most visited root code so far, its cached
@@ -699,7 +740,7 @@ impl EpisodeSearch {
     pub fn poll(&mut self, response: Option<ModelResponse>) -> Result<Poll, PlannerError> {
         let r = self.poll_inner(response);
         if r.is_err() {
-            self.abort_decision();
+            self.discard();
         }
         r
     }

@@ -1,0 +1,63 @@
+//! An aborted decision keeps its tree: a decision at the same observation resumes it.
+
+use lmap_server::planner::fake::{RandomWorld, WorldEvaluator};
+use lmap_server::planner::{plan, EpisodeSearch, Evaluator, ModelSpec, PlannerConfig, Poll};
+
+fn spec() -> ModelSpec {
+    ModelSpec {
+        obs_dim: 2,
+        act_dim: 1,
+        macro_len: 3,
+        codebook_size: 32,
+    }
+}
+
+/// Starts a decision and answers `polls` model requests, then aborts it.
+fn aborted_search(
+    ev: &mut WorldEvaluator<RandomWorld>,
+    obs: &[f32],
+    polls: usize,
+) -> EpisodeSearch {
+    let config = PlannerConfig {
+        depth: 3,
+        prebuild_depth: 1,
+        leaf_batch: 4,
+        ..Default::default()
+    };
+    let mut search = EpisodeSearch::new(spec(), config, 3).unwrap();
+    search.begin_decision(obs, None, Some(100), 1).unwrap();
+    let mut resp = None;
+    for _ in 0..polls {
+        match search.poll(resp.take()).unwrap() {
+            Poll::NeedModel(req) => resp = Some(ev.evaluate(&req).unwrap()),
+            Poll::Done(_) => panic!("the decision finished before it was aborted"),
+        }
+    }
+    search.abort_decision();
+    search
+}
+
+#[test]
+fn the_same_observation_resumes_the_aborted_tree() {
+    let mut ev = WorldEvaluator::new(RandomWorld::new(spec(), 9));
+    let obs = [0.25, -0.5];
+    let mut search = aborted_search(&mut ev, &obs, 12);
+    let kept = search.nodes();
+    assert!(kept > 1, "the aborted search had built a tree");
+    search.begin_decision(&obs, None, Some(100), 1).unwrap();
+    let d = plan(&mut ev, &mut search).unwrap();
+    assert!(d.stats.resumed);
+    assert_eq!(d.stats.reused_nodes as usize, kept);
+    assert!(d.stats.nodes as usize >= kept);
+}
+
+#[test]
+fn another_observation_starts_cold() {
+    let mut ev = WorldEvaluator::new(RandomWorld::new(spec(), 9));
+    let mut search = aborted_search(&mut ev, &[0.25, -0.5], 12);
+    search
+        .begin_decision(&[0.5, 0.5], None, Some(100), 1)
+        .unwrap();
+    let d = plan(&mut ev, &mut search).unwrap();
+    assert!(!d.stats.resumed && d.stats.reused_nodes == 0);
+}
