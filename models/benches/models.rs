@@ -126,7 +126,8 @@ fn main() {
             prior_vs,
             prior,
         };
-        let inf = InferenceModel::new(ckpt);
+        // Every row computed (no prefix sharing, no merging): the model's own cost per row.
+        let inf = InferenceModel::with_options(ckpt, lmap_models::inference::InferenceOptions::full_work());
         println!(
             "{:>6} | {:>28} | {:>28} | {:>28} | {:>12}",
             "batch",
