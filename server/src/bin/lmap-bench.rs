@@ -121,12 +121,12 @@ fn matmul_peak(rows: i64, e: i64) -> f64 {
     2.0 * (rows * e * 4 * e) as f64 / best / 1e9
 }
 
-fn flops(eval: &ModelEvaluator, d: &Decision) -> f64 {
-    let c = &d.stats.model_calls;
-    c.code_probs.rows as f64 * eval.flops_per_row(RequestKind::CodeProbs)
-        + c.outcome_probs.rows as f64 * eval.flops_per_row(RequestKind::OutcomeProbs)
-        + c.decode_one.rows as f64 * eval.flops_per_row(RequestKind::DecodeOne)
-        + c.decode_two.rows as f64 * eval.flops_per_row(RequestKind::DecodeTwo)
+/// FLOPs the model actually ran since its counters were reset (shared prefixes and merged rows
+/// are not counted twice): token positions times the FLOPs of one position.
+fn flops(eval: &ModelEvaluator) -> f64 {
+    let c = eval.model.counters();
+    c.prior_tokens as f64 * eval.flops_per_row(RequestKind::CodeProbs)
+        + c.decoder_tokens as f64 * eval.flops_per_row(RequestKind::DecodeOne)
 }
 
 fn random_obs(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
@@ -143,6 +143,7 @@ fn planner_bench(
         "lmap-bench planner: random-weight models, hopper shapes (O=11, A=3, L=3), 1 thread, fp32"
     );
     println!("paper planner settings (M=16, λ=0.5, N=4, B=4, μ=0.5), cold trees (a fresh search per decision)");
+    println!("inference defaults: shared prefixes and duplicate merging on; GFLOP counts the work actually run");
     for preset in presets {
         let model = ModelConfig::preset(preset)?;
         let peak = matmul_peak(512, model.width as i64);
@@ -178,17 +179,17 @@ fn planner_bench(
                     for rep in 0..=n {
                         let mut search = EpisodeSearch::new(spec, config.clone(), rep as u64)?;
                         let obs = random_obs(&mut rng, spec.obs_dim);
+                        eval.model.reset_counters();
                         let t = Instant::now();
                         // "0 iterations" is the root expansion alone (the planner's first iteration).
                         let d = decide(&mut eval, &mut search, &obs, None, Some(iters.max(1)), 1)?;
                         if rep > 0 {
                             times.push(t.elapsed().as_secs_f64());
                         }
-                        last = Some(d);
+                        last = Some((d, flops(&eval)));
                     }
-                    let d = last.expect("at least one decision");
+                    let (d, f) = last.expect("at least one decision");
                     times.sort_by(|a, b| a.total_cmp(b));
-                    let f = flops(&eval, &d);
                     let model_s = d.stats.model_time.as_secs_f64();
                     let c = &d.stats.model_calls;
                     let calls = c.code_probs.calls
