@@ -200,6 +200,38 @@ fn progress_bar(cfg: &TrainConfig, start: u64, what: &str) -> ProgressBar {
     bar
 }
 
+/// Where a run started, to fill its [`TrainingRecord`].
+struct Progress {
+    /// Step the run (or its resumption) started at.
+    start: u64,
+    began: Instant,
+    tokens_per_step: f64,
+}
+
+impl Progress {
+    fn record(
+        &self,
+        cfg: &TrainConfig,
+        dataset: &str,
+        digest: &str,
+        done: u64,
+        last: &BTreeMap<String, f64>,
+    ) -> TrainingRecord {
+        let wall = self.began.elapsed().as_secs_f64();
+        TrainingRecord {
+            dataset: dataset.into(),
+            dataset_digest: digest.into(),
+            steps: done,
+            seed: cfg.seed,
+            batch_size: cfg.batch_size,
+            learning_rate: cfg.learning_rate,
+            final_losses: last.clone(),
+            tokens_per_second: (done - self.start) as f64 * self.tokens_per_step / wall,
+            wall_seconds: wall,
+        }
+    }
+}
+
 /// Without a terminal, one plain progress line every `every` steps (for logs of background runs).
 fn log_line(cfg: &TrainConfig, bar: &ProgressBar, what: &str, step: u64, every: u64) {
     if cfg.progress && bar.is_hidden() && (step.is_multiple_of(every) || step == cfg.steps) {
@@ -342,18 +374,12 @@ pub fn train_vqvae(
         bar.set_position(done);
         log_line(cfg, &bar, "vqvae", done, 250);
         if done % cfg.checkpoint_every == 0 || done == cfg.steps {
-            manifest.vqvae = Some(TrainingRecord {
-                dataset: dataset_name.into(),
-                dataset_digest: dataset_digest.into(),
-                steps: done,
-                seed: cfg.seed,
-                batch_size: cfg.batch_size,
-                learning_rate: cfg.learning_rate,
-                final_losses: last.clone(),
-                tokens_per_second: (done - start) as f64 * tokens_per_step
-                    / began.elapsed().as_secs_f64(),
-                wall_seconds: began.elapsed().as_secs_f64(),
-            });
+            let progress = Progress {
+                start,
+                began,
+                tokens_per_step,
+            };
+            manifest.vqvae = Some(progress.record(cfg, dataset_name, dataset_digest, done, &last));
             save_tensors(&vs, &dir.join(VQVAE_FILE))?;
             opt.save(&state_path)?;
             write_manifest(dir, &manifest)?;
@@ -463,18 +489,12 @@ pub fn train_prior(
         bar.set_position(done);
         log_line(cfg, &bar, "prior", done, 250);
         if done % cfg.checkpoint_every == 0 || done == cfg.steps {
-            manifest.prior = Some(TrainingRecord {
-                dataset: dataset_name.into(),
-                dataset_digest: dataset_digest.into(),
-                steps: done,
-                seed: cfg.seed,
-                batch_size: cfg.batch_size,
-                learning_rate: cfg.learning_rate,
-                final_losses: last.clone(),
-                tokens_per_second: (done - start) as f64 * tokens_per_step
-                    / began.elapsed().as_secs_f64(),
-                wall_seconds: began.elapsed().as_secs_f64(),
-            });
+            let progress = Progress {
+                start,
+                began,
+                tokens_per_step,
+            };
+            manifest.prior = Some(progress.record(cfg, dataset_name, dataset_digest, done, &last));
             save_tensors(&vs, &dir.join(PRIOR_FILE))?;
             opt.save(&state_path)?;
             write_manifest(dir, &manifest)?;

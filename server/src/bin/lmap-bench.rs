@@ -106,10 +106,11 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
-/// GFLOP/s of a plain [rows, E] × [E, 4E] product (the largest matmul of a block).
-fn matmul_peak(rows: i64, e: i64) -> f64 {
-    let a = Tensor::randn([rows, e], (Kind::Float, Device::Cpu));
-    let b = Tensor::randn([e, 4 * e], (Kind::Float, Device::Cpu));
+/// GFLOP/s of a plain [rows, E] × [E, 4E] product (the largest matmul of a block), best of
+/// 300 ms of calls, in `kind` (Float or BFloat16).
+fn matmul_peak_of(rows: i64, e: i64, kind: Kind) -> f64 {
+    let a = Tensor::randn([rows, e], (kind, Device::Cpu));
+    let b = Tensor::randn([e, 4 * e], (kind, Device::Cpu));
     let _ = a.matmul(&b);
     let mut best = f64::INFINITY;
     let start = Instant::now();
@@ -119,6 +120,10 @@ fn matmul_peak(rows: i64, e: i64) -> f64 {
         best = best.min(t.elapsed().as_secs_f64());
     }
     2.0 * (rows * e * 4 * e) as f64 / best / 1e9
+}
+
+fn matmul_peak(rows: i64, e: i64) -> f64 {
+    matmul_peak_of(rows, e, Kind::Float)
 }
 
 /// FLOPs the model actually ran since its counters were reset (shared prefixes and merged rows
@@ -577,17 +582,7 @@ fn quality_bench(
 }
 
 fn matmul_peak_bf16(rows: i64, e: i64) -> f64 {
-    let a = Tensor::randn([rows, e], (Kind::BFloat16, Device::Cpu));
-    let b = Tensor::randn([e, 4 * e], (Kind::BFloat16, Device::Cpu));
-    let _ = a.matmul(&b);
-    let mut best = f64::INFINITY;
-    let start = Instant::now();
-    while start.elapsed() < Duration::from_millis(300) {
-        let t = Instant::now();
-        let _ = a.matmul(&b);
-        best = best.min(t.elapsed().as_secs_f64());
-    }
-    2.0 * (rows * e * 4 * e) as f64 / best / 1e9
+    matmul_peak_of(rows, e, Kind::BFloat16)
 }
 
 fn main() -> Result<()> {
