@@ -127,7 +127,10 @@ fn main() {
             prior,
         };
         // Every row computed (no prefix sharing, no merging): the model's own cost per row.
-        let inf = InferenceModel::with_options(ckpt, lmap_models::inference::InferenceOptions::full_work());
+        let inf = InferenceModel::with_options(
+            ckpt,
+            lmap_models::inference::InferenceOptions::full_work(),
+        );
         println!(
             "{:>6} | {:>28} | {:>28} | {:>28} | {:>12}",
             "batch",
