@@ -1,10 +1,9 @@
 # Alerting rules for lmap-server (`promtool check rules docker/prometheus/alerts.yml`; the metric names
 # are checked against a live server by tests/test_deploy_prometheus.py).
 #
-# Constants that mirror server settings (the server exports no gauge for them yet; keep in sync):
+# The session and node limits come from the server's own gauges (lmap_sessions_max,
+# lmap_tree_nodes_max). One constant mirrors a client setting (keep in sync):
 #   0.100      default budget_ms = 100 (--default-budget-ms); use the budget your workers send
-#   1024       --max-sessions
-#   20000000   --global-max-nodes
 groups:
   - name: lmap-server
     rules:
@@ -43,26 +42,27 @@ groups:
         annotations:
           summary: "{{ $labels.instance }}: the 1st percentile of budget slack is negative (late answers)"
       - alert: LmapSessionTableNearFull
-        expr: max by (instance) (lmap_sessions_active) > 0.9 * 1024
+        expr: max by (instance) (lmap_sessions_active / lmap_sessions_max) > 0.9
         for: 5m
         labels: {severity: warning}
         annotations:
-          summary: "{{ $labels.instance }}: {{ $value }} open episodes, over 90% of --max-sessions (1024)"
+          summary: "{{ $labels.instance }}: open episodes at {{ $value | humanizePercentage }} of --max-sessions"
           description: "StartEpisode fails with RESOURCE_EXHAUSTED when full. Scale out (the client hashes episodes over the headless Service's replicas) or end episodes."
       - alert: LmapTreeNodesNearLimit
         expr: |
-          max by (instance) (lmap_tree_nodes_total) > 0.9 * 20000000
+          max by (instance) (lmap_tree_nodes_total / lmap_tree_nodes_max) > 0.9
             or sum by (instance) (rate(lmap_sessions_closed_total{reason="evicted"}[10m])) > 0
         for: 5m
         labels: {severity: warning}
         annotations:
           summary: "{{ $labels.instance }}: search trees near --global-max-nodes (idle episodes are being evicted)"
       # The planner executor is not healthy: the replica is down, the planner loop restarted, a search
-      # or forward pass panicked, or the model fails. (Readiness itself is grpc.health.v1, which the
-      # Kubernetes probes use; the server exports no readiness gauge.)
+      # or forward pass panicked, or the model fails. (lmap_ready mirrors grpc.health.v1, which the
+      # Kubernetes probes use.)
       - alert: LmapExecutorNotReady
         expr: |
           up{job=~"lmap.*"} == 0
+            or lmap_ready == 0
             or increase(lmap_executor_restarts_total[10m]) > 0
             or increase(lmap_panics_total[10m]) > 0
             or sum by (instance, job) (increase(lmap_model_errors_total[10m])) > 0

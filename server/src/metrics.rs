@@ -29,6 +29,9 @@
 //! | `lmap_sessions_started_total` | counter | | episodes opened |
 //! | `lmap_sessions_closed_total` | counter | `reason` (`ended`, `expired`, `evicted`) | episodes closed |
 //! | `lmap_build_info` | gauge (1) | `version`, `model_digest` | what is served |
+//! | `lmap_ready` | gauge | | 1 while health is SERVING (planner warm), else 0 |
+//! | `lmap_sessions_max` | gauge | | the open-episode limit (`--max-sessions`) |
+//! | `lmap_tree_nodes_max` | gauge | | the node limit of all trees (`--global-max-nodes`) |
 
 use std::net::SocketAddr;
 use std::sync::OnceLock;
@@ -64,6 +67,9 @@ pub const SESSIONS_ACTIVE: &str = "lmap_sessions_active";
 pub const SESSIONS_STARTED: &str = "lmap_sessions_started_total";
 pub const SESSIONS_CLOSED: &str = "lmap_sessions_closed_total";
 pub const BUILD_INFO: &str = "lmap_build_info";
+pub const READY: &str = "lmap_ready";
+pub const SESSIONS_MAX: &str = "lmap_sessions_max";
+pub const TREE_NODES_MAX: &str = "lmap_tree_nodes_max";
 
 /// Latency buckets, seconds: 50 µs to ~100 s, geometric ×1.5 (finer around 10–200 ms budgets).
 pub fn latency_buckets() -> Vec<f64> {

@@ -239,6 +239,10 @@ fn build_core(cfg: ServerConfig, backend: Backend) -> Arc<Core> {
     cfg.planner = planner;
     let executor = Executor::start(backend.factory, backend.spec, cfg.executor.clone());
     metrics::gauge!(m::BUILD_INFO, "version" => env!("CARGO_PKG_VERSION"), "model_digest" => backend.identity.digest.clone()).set(1.0);
+    // Limits as gauges, so that alerts compare usage with them instead of copies of the flags.
+    metrics::gauge!(m::SESSIONS_MAX).set(cfg.limits.max_sessions as f64);
+    metrics::gauge!(m::TREE_NODES_MAX).set(cfg.limits.global_max_nodes as f64);
+    metrics::gauge!(m::READY).set(0.0);
     Arc::new(Core::new(
         cfg,
         backend.spec,
@@ -280,6 +284,7 @@ pub async fn run(
                         reporter
                             .set_service_status("", tonic_health::ServingStatus::Serving)
                             .await;
+                        metrics::gauge!(m::READY).set(1.0);
                         tracing::info!("planner ready: health SERVING");
                         return;
                     }
@@ -343,6 +348,7 @@ pub async fn run(
             reporter
                 .set_service_status(proto::SERVICE_NAME, tonic_health::ServingStatus::NotServing)
                 .await;
+            metrics::gauge!(m::READY).set(0.0);
             reporter
                 .set_service_status("", tonic_health::ServingStatus::NotServing)
                 .await;
