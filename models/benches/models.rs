@@ -5,12 +5,10 @@
 use std::time::Instant;
 
 use lmap_models::checkpoint::{new_prior, new_vqvae, Checkpoint};
-use lmap_models::config::{EnvConfig, ModelConfig, TokenShape};
-use lmap_models::dataset::Normalizer;
+use lmap_models::config::ModelConfig;
 use lmap_models::train::{AdamW, TrainConfig};
 use lmap_models::transformer::block_flops_per_token;
-use lmap_models::vqvae::VqLossConfig;
-use lmap_models::{InferenceModel, Manifest};
+use lmap_models::InferenceModel;
 use tch::{Device, Kind, Tensor};
 
 /// Median seconds of `f` over enough calls to fill ~`budget` seconds (at least 3).
@@ -27,35 +25,13 @@ fn time_it(budget: f64, mut f: impl FnMut()) -> f64 {
     samples[samples.len() / 2]
 }
 
-/// GFLOP/s of a plain [rows, E] × [E, 4E] product (the MLP's first layer, the largest matmul).
 fn matmul_peak(rows: i64, e: i64, budget: f64) -> f64 {
-    let a = Tensor::randn([rows, e], (Kind::Float, Device::Cpu));
-    let b = Tensor::randn([e, 4 * e], (Kind::Float, Device::Cpu));
-    let secs = time_it(budget, || {
-        let _ = a.matmul(&b);
-    });
-    2.0 * (rows * e * 4 * e) as f64 / secs / 1e9
-}
-
-fn manifest(model: ModelConfig) -> Manifest {
-    // Hopper shapes: O = 11, A = 3, L = 3, T = 2.
-    let shape = TokenShape {
-        obs_dim: 11,
-        act_dim: 3,
-        macro_len: 3,
-        tokens_per_window: 2,
-    };
-    let norm = Normalizer {
-        obs_mean: vec![0.0; 11],
-        obs_std: vec![1.0; 11],
-        act_mean: vec![0.0; 3],
-        act_std: vec![1.0; 3],
-        return_mean: 0.0,
-        return_std: 1.0,
-    };
-    let mut env = EnvConfig::for_env("lmap/HopperModNoise-v0").expect("hopper config");
-    env.tokens_per_window = 2;
-    Manifest::new(env, shape, model, VqLossConfig::default(), norm)
+    lmap_models::measure::matmul_gflops(
+        rows,
+        e,
+        Kind::Float,
+        std::time::Duration::from_secs_f64(budget),
+    )
 }
 
 fn main() {
@@ -66,7 +42,7 @@ fn main() {
     println!("lmap-models benchmark, 1 intra-op thread, fp32, hopper shapes (O=11, A=3, L=3)");
     for preset in ["cpu", "paper"] {
         let model = ModelConfig::preset(preset).expect("preset");
-        let m = manifest(model.clone());
+        let m = lmap_models::measure::hopper_manifest(model.clone());
         let (e, k) = (model.width as f64, model.codebook_size as f64);
         let (vq_vs, vqvae) = new_vqvae(&m, Device::Cpu);
         let (prior_vs, prior) = new_prior(&m, Device::Cpu);

@@ -8,6 +8,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod dataset;
 pub mod inference;
+pub mod measure;
 pub mod prior;
 pub mod synthetic;
 pub mod train;

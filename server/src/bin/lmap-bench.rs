@@ -10,19 +10,18 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use lmap_models::checkpoint::Checkpoint;
-use lmap_models::config::{EnvConfig, ModelConfig, TokenShape};
-use lmap_models::dataset::Normalizer;
+use lmap_models::config::ModelConfig;
 use lmap_models::inference::{InferenceOptions, Precision};
+use lmap_models::measure::{hopper_manifest, matmul_gflops};
 use lmap_models::transformer::block_flops_per_token;
-use lmap_models::vqvae::VqLossConfig;
-use lmap_models::{InferenceModel, Manifest};
+use lmap_models::InferenceModel;
 use lmap_server::model::ModelEvaluator;
 use lmap_server::planner::{
     decide, Compat, Decision, EpisodeSearch, Evaluator, PlannerConfig, RequestKind,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Kind};
 
 #[derive(Parser)]
 #[command(
@@ -80,50 +79,13 @@ enum Command {
     },
 }
 
-/// Hopper shapes (O = 11, A = 3, L = 3, T = 2), as the official latency reference used.
-pub fn hopper_manifest(model: ModelConfig) -> Manifest {
-    let shape = TokenShape {
-        obs_dim: 11,
-        act_dim: 3,
-        macro_len: 3,
-        tokens_per_window: 2,
-    };
-    let norm = Normalizer {
-        obs_mean: vec![0.0; 11],
-        obs_std: vec![1.0; 11],
-        act_mean: vec![0.0; 3],
-        act_std: vec![1.0; 3],
-        return_mean: 0.0,
-        return_std: 1.0,
-    };
-    let env =
-        EnvConfig::for_env("lmap/HopperModNoise-v0").expect("hopper has a data configuration");
-    Manifest::new(env, shape, model, VqLossConfig::default(), norm)
-}
-
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     let i = ((sorted.len() as f64 - 1.0) * q).round() as usize;
     sorted[i.min(sorted.len() - 1)]
 }
 
-/// GFLOP/s of a plain [rows, E] × [E, 4E] product (the largest matmul of a block), best of
-/// 300 ms of calls, in `kind` (Float or BFloat16).
-fn matmul_peak_of(rows: i64, e: i64, kind: Kind) -> f64 {
-    let a = Tensor::randn([rows, e], (kind, Device::Cpu));
-    let b = Tensor::randn([e, 4 * e], (kind, Device::Cpu));
-    let _ = a.matmul(&b);
-    let mut best = f64::INFINITY;
-    let start = Instant::now();
-    while start.elapsed() < Duration::from_millis(300) {
-        let t = Instant::now();
-        let _ = a.matmul(&b);
-        best = best.min(t.elapsed().as_secs_f64());
-    }
-    2.0 * (rows * e * 4 * e) as f64 / best / 1e9
-}
-
 fn matmul_peak(rows: i64, e: i64) -> f64 {
-    matmul_peak_of(rows, e, Kind::Float)
+    matmul_gflops(rows, e, Kind::Float, Duration::from_millis(300))
 }
 
 /// FLOPs the model actually ran since its counters were reset (shared prefixes and merged rows
@@ -582,7 +544,7 @@ fn quality_bench(
 }
 
 fn matmul_peak_bf16(rows: i64, e: i64) -> f64 {
-    matmul_peak_of(rows, e, Kind::BFloat16)
+    matmul_gflops(rows, e, Kind::BFloat16, Duration::from_millis(300))
 }
 
 fn main() -> Result<()> {
