@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Train, export and evaluate the baseline runs one at a time (one core), skipping finished ones.
+# Usage: bash baselines/run_queue.sh DATASET_NAME "algo:seed:steps ..."   (from the repository root)
+#   e.g. bash baselines/run_queue.sh hopper-mod-medium "bc:0:20000 iql:0:30000 cql:0:10000"
+set -euo pipefail
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
+ds=$1; shift
+for item in $1; do
+  IFS=: read -r algo seed steps <<<"$item"
+  name=$algo-s$seed
+  run=runs/baselines/$ds/$name
+  pol=baselines/policies/$ds
+  mkdir -p "$run" "$pol"
+  if [ ! -f "$run/train.json" ]; then
+    echo "$(date -u +%T) train $ds $name steps=$steps"
+    .venv-baselines/bin/python baselines/train_d3rlpy.py --algo "$algo" --data "data/$ds.hdf5" --seed "$seed" \
+      --steps "$steps" --save-interval 5 --out "$run" > "$run/train.log" 2>&1
+  fi
+  cp "$run/policy.npz" "$pol/$name.npz"
+  cp "$run/train.json" "$pol/$name.train.json"
+  echo "$(date -u +%T) eval $ds $name"
+  .venv/bin/python -m lmap_client.evaluate --env lmap/HopperModNoise-v0 --episodes 20 --workers 1 --seed 1000 \
+    --policy "actor:$pol/$name.npz" --deterministic --no-progress --out "runs/baselines/eval/$ds/$name" \
+    > "runs/baselines/eval/$ds-$name.txt" 2>&1 || true
+  mkdir -p runs/baselines/eval/$ds; mv "runs/baselines/eval/$ds-$name.txt" "runs/baselines/eval/$ds/$name.txt"
+  cat "runs/baselines/eval/$ds/$name.txt"
+done
+echo "$(date -u +%T) queue done"

@@ -1,0 +1,159 @@
+"""Train a d3rlpy offline-RL baseline (BC, IQL, CQL) on an lmap D4RL-layout dataset and export its actor.
+
+Run with the separate baselines venv (d3rlpy 2.8.1 pins gymnasium==1.0.0; see baselines/README.md)::
+
+    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 .venv-baselines/bin/python baselines/train_d3rlpy.py \
+        --algo iql --data data/hopper-mod-medium.hdf5 --seed 0 --steps 50000 --out runs/baselines/medium/iql-s0
+
+Writes into --out:
+  model.d3        the full d3rlpy model (config + parameters + optimizer state), d3rlpy's ``load_learnable``
+  policy.npz      the actor exported to ``lmap_client.policy.ActorPolicy`` layout (verified, see export.py)
+  train.json      wall time, steps, steps/s, hyperparameters, final epoch losses, export check
+  logs/           d3rlpy's per-epoch CSV metrics and periodic checkpoints (model_<step>.d3)
+"""
+
+from __future__ import annotations
+
+import os
+
+# One core: the other core of this machine runs benchmarks.  Must be set before torch is imported.
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import h5py  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+torch.set_num_interop_threads(1)
+
+import d3rlpy  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from export import export_actor  # noqa: E402
+
+BATCH_SIZE = 256
+
+
+def load_dataset(path: str) -> tuple[d3rlpy.dataset.MDPDataset, np.ndarray]:
+    with h5py.File(path, "r") as h:
+        obs = h["observations"][:].astype(np.float32)
+        act = h["actions"][:].astype(np.float32)
+        rew = h["rewards"][:].astype(np.float32)
+        term = h["terminals"][:].astype(bool)
+        tout = h["timeouts"][:].astype(bool)
+    # d3rlpy splits episodes at terminals | timeouts; the final row must close an episode.
+    if not (term[-1] or tout[-1]):
+        tout[-1] = True
+    dataset = d3rlpy.dataset.MDPDataset(
+        observations=obs, actions=act, rewards=rew, terminals=term, timeouts=tout,
+        action_space=d3rlpy.constants.ActionSpace.CONTINUOUS,
+    )
+    return dataset, obs
+
+
+def make_algo(name: str, steps: int, device: str):
+    """d3rlpy's defaults per algorithm (batch 256); IQL with the reward scaling and actor cosine schedule of
+    d3rlpy's MuJoCo reproduction script (reproductions/offline/iql.py)."""
+    if name == "bc":
+        # BCConfig defaults: lr 1e-3, Adam, deterministic tanh policy, [256, 256] ReLU encoder.
+        cfg = d3rlpy.algos.BCConfig(batch_size=BATCH_SIZE)
+    elif name == "iql":
+        cfg = d3rlpy.algos.IQLConfig(
+            actor_learning_rate=3e-4,
+            critic_learning_rate=3e-4,
+            batch_size=BATCH_SIZE,
+            expectile=0.7,
+            weight_temp=3.0,
+            max_weight=100.0,
+            reward_scaler=d3rlpy.preprocessing.ReturnBasedRewardScaler(multiplier=1000.0),
+            actor_optim_factory=d3rlpy.optimizers.AdamFactory(
+                lr_scheduler_factory=d3rlpy.optimizers.CosineAnnealingLRFactory(T_max=steps)
+            ),
+        )
+    elif name == "cql":
+        # CQLConfig defaults: actor 1e-4, critic 3e-4, temp 1e-4, alpha 1e-4, alpha_threshold 10,
+        # conservative_weight 5, n_action_samples 10, 2 critics, [256, 256] ReLU encoders.
+        cfg = d3rlpy.algos.CQLConfig(batch_size=BATCH_SIZE)
+    else:
+        raise SystemExit(f"unknown --algo {name!r}")
+    return cfg.create(device=device)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--algo", required=True, choices=["bc", "iql", "cql"])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--seed", type=int, required=True)
+    ap.add_argument("--steps", type=int, required=True, help="gradient steps (multiple of --steps-per-epoch)")
+    ap.add_argument("--steps-per-epoch", type=int, default=1000)
+    ap.add_argument("--save-interval", type=int, default=10, help="checkpoint every this many epochs")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--device", default="cpu:0")
+    args = ap.parse_args()
+    if args.steps % args.steps_per_epoch:
+        ap.error("--steps must be a multiple of --steps-per-epoch")
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.time()
+    d3rlpy.seed(args.seed)
+    dataset, obs = load_dataset(args.data)
+    algo = make_algo(args.algo, args.steps, args.device)
+
+    history = []
+    t_fit = time.time()
+    fitter = algo.fitter(
+        dataset,
+        n_steps=args.steps,
+        n_steps_per_epoch=args.steps_per_epoch,
+        experiment_name="logs",
+        with_timestamp=False,
+        logger_adapter=d3rlpy.logging.FileAdapterFactory(root_dir=str(out)),
+        show_progress=False,
+        save_interval=args.save_interval,
+    )
+    for epoch, metrics in fitter:
+        done = epoch * args.steps_per_epoch
+        el = time.time() - t_fit
+        history.append({"epoch": epoch, "step": done, "elapsed_s": round(el, 1),
+                        **{k: float(v) for k, v in metrics.items()}})
+        losses = {k: round(float(v), 4) for k, v in metrics.items() if k.endswith("loss") or k in ("temp", "alpha")}
+        print(f"[{args.algo} s{args.seed}] step {done}/{args.steps} {done / el:.1f} steps/s {losses}", flush=True)
+        (out / "progress.json").write_text(json.dumps(history[-1]))
+    train_wall = time.time() - t_fit
+
+    algo.save(str(out / "model.d3"))
+    meta = {"source": "d3rlpy", "algo": args.algo, "seed": args.seed, "steps": args.steps,
+            "batch_size": BATCH_SIZE, "dataset": os.path.basename(args.data), "d3rlpy": d3rlpy.__version__}
+    check = export_actor(algo, obs, out / "policy.npz", meta)
+
+    final = {k: v for k, v in history[-1].items() if k not in ("epoch", "step", "elapsed_s")}
+    record = {
+        "algo": args.algo, "seed": args.seed, "data": args.data, "steps": args.steps,
+        "batch_size": BATCH_SIZE, "steps_per_epoch": args.steps_per_epoch,
+        "train_wall_s": round(train_wall, 1), "total_wall_s": round(time.time() - t_start, 1),
+        "steps_per_s": round(args.steps / train_wall, 2),
+        "final_epoch_metrics": final,
+        "config": json.loads(algo.config.serialize()),
+        "export_check": check,
+        "versions": {"d3rlpy": d3rlpy.__version__, "torch": torch.__version__, "numpy": np.__version__,
+                     "python": platform.python_version()},
+        "threads": {"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
+        "command": " ".join(sys.argv),
+    }
+    (out / "train.json").write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+    print(json.dumps({k: record[k] for k in ("algo", "seed", "steps", "train_wall_s", "steps_per_s",
+                                             "final_epoch_metrics", "export_check")}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
