@@ -1,0 +1,73 @@
+"""Markdown tables of the baseline evaluations: one row per run, then per method the pooled mean ± s.e.
+over all seeds x episodes (std(ddof=1)/sqrt(n), as lmap_client.scores.mean_stderr).
+
+    python baselines/summarize.py hopper-mod-medium [hopper-mod-medium-replay ...]
+
+Reads runs/baselines/eval/<dataset>/<algo>-s<seed>/{results.json,episodes.csv} and
+baselines/policies/<dataset>/<algo>-s<seed>.train.json; copies each results.json next to the policy as
+<algo>-s<seed>.eval.json.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ORDER = {"bc": 0, "iql": 1, "cql": 2}
+
+
+def mean_se(v: list[float]) -> tuple[float, float]:
+    m = sum(v) / len(v)
+    if len(v) < 2:
+        return m, 0.0
+    return m, math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) / math.sqrt(len(v))
+
+
+def table(ds: str) -> str:
+    ev = ROOT / "runs/baselines/eval" / ds
+    pol = ROOT / "baselines/policies" / ds
+    runs = sorted((d for d in ev.iterdir() if (d / "results.json").exists()),
+                  key=lambda d: (ORDER.get(d.name.split("-s")[0], 9), d.name))
+    lines = [f"### {ds}", "",
+             "| method | seed | normalized score | return | length | latency p50 / p99 (ms) | steps | batch | train wall (s) | steps/s |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    pooled: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    steps_of: dict[str, set] = defaultdict(set)
+    for d in runs:
+        algo, seed = d.name.split("-s")
+        res = json.loads((d / "results.json").read_text())
+        shutil.copy(d / "results.json", pol / f"{d.name}.eval.json")
+        s = res["summary"]
+        tr = json.loads((pol / f"{d.name}.train.json").read_text())
+        with open(d / "episodes.csv") as f:
+            rows = [r for r in csv.DictReader(f) if not r["error"]]
+        for r in rows:
+            pooled[algo]["score"].append(float(r["normalized_score"]))
+            pooled[algo]["return"].append(float(r["return"]))
+            pooled[algo]["length"].append(float(r["length"]))
+        steps_of[algo].add(tr["steps"])
+        ns, rt, ln, lat = s["normalized_score"], s["return"], s["length"], s["latency_ms"]
+        lines.append(f"| {algo.upper()} | {seed} | {ns['mean']:.2f} ± {ns['stderr']:.2f} | {rt['mean']:.1f} ± {rt['stderr']:.1f} "
+                     f"| {ln['mean']:.1f} ± {ln['stderr']:.1f} | {lat['p50']:.3f} / {lat['p99']:.3f} | {tr['steps']} "
+                     f"| {tr['batch_size']} | {tr['train_wall_s']:.0f} | {tr['steps_per_s']:.1f} |")
+    lines += ["", "| method | seeds x episodes | normalized score (pooled) | return (pooled) | length (pooled) | steps |",
+              "|---|---|---|---|---|---|"]
+    for algo in sorted(pooled, key=lambda a: ORDER.get(a, 9)):
+        p = pooled[algo]
+        n_seeds = sum(1 for d in runs if d.name.startswith(algo + "-s"))
+        ms, ss = mean_se(p["score"])
+        mr, sr = mean_se(p["return"])
+        ml, sl = mean_se(p["length"])
+        lines.append(f"| {algo.upper()} | {n_seeds} x {len(p['score']) // max(n_seeds, 1)} = {len(p['score'])} "
+                     f"| {ms:.2f} ± {ss:.2f} | {mr:.1f} ± {sr:.1f} | {ml:.1f} ± {sl:.1f} | {','.join(map(str, sorted(steps_of[algo])))} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print("\n".join(table(ds) for ds in (sys.argv[1:] or ["hopper-mod-medium"])))
