@@ -9,17 +9,19 @@
 //!   computed once and every row extends it from its cached keys and values;
 //! - **duplicate merging**: identical rows (a peaked prior samples the same outcome repeatedly)
 //!   are computed once and copied back;
-//! - **bf16**: weights and activations in bfloat16 (AMX on this CPU); outputs, softmax and all
-//!   values the search uses are float32.
+//! - **bf16**: the matrix products' weights and inputs in bfloat16 (AMX on this CPU); layer norms,
+//!   attention, residuals, softmax and all values the search uses are float32.
+//!
+//! The passes themselves are [`crate::engine`]'s.
 
 use std::cell::Cell;
 use std::collections::HashMap;
 
 use serde::{Deserialize, Serialize};
-use tch::{Device, Kind, Tensor};
+use tch::Kind;
 
 use crate::checkpoint::Checkpoint;
-use crate::transformer::KvCache;
+use crate::engine::{Cache, FusedDecoder, FusedPrior};
 use crate::ModelError;
 
 /// Decoded (s, z, z') rows, row-major.
@@ -107,42 +109,61 @@ impl InferenceOptions {
 pub struct WorkCounters {
     /// Rows requested, over all calls.
     pub rows_requested: u64,
-    /// Token positions run through the prior.
+    /// Token positions run through the prior (not counting the padding rows of bucketed shapes).
     pub prior_tokens: u64,
     /// Token positions run through the decoder.
     pub decoder_tokens: u64,
 }
 
-/// A checkpoint ready to serve: weights frozen, one device.
+/// A checkpoint ready to serve: weights frozen, the engine's copies at the chosen precision.
 pub struct InferenceModel {
     pub checkpoint: Checkpoint,
     pub options: InferenceOptions,
-    device: Device,
-    kind: Kind,
+    prior: FusedPrior,
+    decoder: FusedDecoder,
     counters: Cell<WorkCounters>,
-}
-
-fn to_vec(t: &Tensor) -> Result<Vec<f32>, ModelError> {
-    Ok(Vec::<f32>::try_from(
-        t.to_kind(Kind::Float).contiguous().view([-1]),
-    )?)
 }
 
 /// Distinct rows by exact bit pattern: (index of each distinct row's first occurrence, the
 /// distinct row of every input row).
-fn distinct<K: std::hash::Hash + Eq>(keys: impl Iterator<Item = K>) -> (Vec<i64>, Vec<i64>) {
-    let mut seen: HashMap<K, i64> = HashMap::new();
+fn distinct<K: std::hash::Hash + Eq>(keys: impl Iterator<Item = K>) -> (Vec<usize>, Vec<usize>) {
+    let mut seen: HashMap<K, usize> = HashMap::new();
     let mut firsts = Vec::new();
     let inverse = keys
         .enumerate()
         .map(|(i, k)| {
             *seen.entry(k).or_insert_with(|| {
-                firsts.push(i as i64);
-                firsts.len() as i64 - 1
+                firsts.push(i);
+                firsts.len() - 1
             })
         })
         .collect();
     (firsts, inverse)
+}
+
+/// `rows` padded (with copies of its last row) to a bucketed length: the matrix libraries plan
+/// and cache a kernel per shape, and in bf16 planning one cost as much as the pass itself, so
+/// passes keep to a few shapes: powers of two up to 16 rows, then multiples of 16.
+fn padded(mut rows: Vec<usize>) -> Vec<usize> {
+    let n = rows.len();
+    let target = if n <= 16 {
+        n.next_power_of_two()
+    } else {
+        n.div_ceil(16) * 16
+    };
+    if let Some(&last) = rows.last() {
+        rows.resize(target, last);
+    }
+    rows
+}
+
+/// Rows `index` of `src` [.., width], in order.
+fn pick<T: Copy>(src: &[T], width: usize, index: &[usize]) -> Vec<T> {
+    let mut out = Vec::with_capacity(index.len() * width);
+    for &i in index {
+        out.extend_from_slice(&src[i * width..(i + 1) * width]);
+    }
+    out
 }
 
 impl InferenceModel {
@@ -163,18 +184,15 @@ impl InferenceModel {
         checkpoint.prior_vs.freeze();
         let kind = match options.precision {
             Precision::F32 => Kind::Float,
-            Precision::Bf16 => {
-                checkpoint.vqvae_vs.bfloat16();
-                checkpoint.prior_vs.bfloat16();
-                Kind::BFloat16
-            }
+            Precision::Bf16 => Kind::BFloat16,
         };
-        let device = checkpoint.vqvae_vs.device();
+        let prior = FusedPrior::new(&checkpoint.prior, kind);
+        let decoder = FusedDecoder::new(&checkpoint.vqvae, kind);
         Self {
             checkpoint,
             options,
-            device,
-            kind,
+            prior,
+            decoder,
             counters: Cell::new(WorkCounters::default()),
         }
     }
@@ -191,7 +209,7 @@ impl InferenceModel {
     pub fn reset_counters(&self) {
         self.counters.set(WorkCounters::default());
     }
-    fn count(&self, rows: usize, prior: i64, decoder: i64) {
+    fn count(&self, rows: usize, prior: usize, decoder: usize) {
         let mut c = self.counters.get();
         c.rows_requested += rows as u64;
         c.prior_tokens += prior as u64;
@@ -237,127 +255,88 @@ impl InferenceModel {
         k
     }
 
-    /// Distinct rows (when merging duplicates): their first indices, and every row's distinct index.
-    fn rows(&self, states: &[f32], codes: &[&[u32]]) -> (Vec<i64>, Option<Vec<i64>>) {
+    /// The rows to compute (distinct ones when merging duplicates, padded to a bucketed length)
+    /// and, when merging, every requested row's index among them.
+    fn rows(&self, states: &[f32], codes: &[&[u32]]) -> (Vec<usize>, Option<Vec<usize>>, usize) {
         let n = states.len() / self.obs_dim();
-        if !self.options.merge_duplicates {
-            return ((0..n as i64).collect(), None);
+        let (rows, inverse) = if self.options.merge_duplicates {
+            let (firsts, inverse) = distinct((0..n).map(|i| self.key(states, codes, i)));
+            (firsts, Some(inverse))
+        } else {
+            ((0..n).collect(), None)
+        };
+        let real = rows.len();
+        (padded(rows), inverse, real)
+    }
+
+    /// `f` over consecutive chunks of at most `chunk_rows` of `rows`, outputs concatenated.
+    fn chunked<T>(&self, rows: &[usize], mut f: impl FnMut(&[usize]) -> Vec<T>) -> Vec<T> {
+        let mut out = Vec::new();
+        for chunk in rows.chunks(self.options.chunk_rows.max(1)) {
+            out.extend(f(chunk));
         }
-        let (firsts, inverse) = distinct((0..n).map(|i| self.key(states, codes, i)));
-        (firsts, Some(inverse))
+        out
     }
 
-    fn state_tensor(&self, states: &[f32], rows: &[i64]) -> Tensor {
-        let o = self.obs_dim();
-        let picked: Vec<f32> = rows
-            .iter()
-            .flat_map(|&r| states[r as usize * o..(r as usize + 1) * o].iter().copied())
-            .collect();
-        Tensor::from_slice(&picked)
-            .view([rows.len() as i64, o as i64])
-            .to_device(self.device)
-            .to_kind(self.kind)
-    }
-
-    fn code_tensor(&self, codes: &[u32], rows: &[i64]) -> Tensor {
-        let v: Vec<i64> = rows.iter().map(|&r| codes[r as usize] as i64).collect();
-        Tensor::from_slice(&v).to_device(self.device)
-    }
-
-    /// Runs `f` over row chunks [start, len) of `n` rows and concatenates along rows.
-    fn chunked(&self, n: i64, f: impl Fn(i64, i64) -> Tensor) -> Tensor {
-        let step = self.options.chunk_rows.max(1) as i64;
-        if n <= step {
-            return f(0, n);
-        }
-        let parts: Vec<Tensor> = (0..n)
-            .step_by(step as usize)
-            .map(|s| f(s, step.min(n - s)))
-            .collect();
-        Tensor::cat(&parts, 0)
-    }
-
-    /// Scatters distinct-row outputs [u, ..] back to every requested row.
-    fn expand(&self, out: Tensor, inverse: &Option<Vec<i64>>) -> Tensor {
+    /// Outputs [computed rows, width] back to every requested row.
+    fn expand(out: &[f32], width: usize, inverse: &Option<Vec<usize>>, n: usize) -> Vec<f32> {
         match inverse {
-            Some(inv) => out.index_select(0, &Tensor::from_slice(inv).to_device(self.device)),
-            None => out,
+            Some(inv) => pick(out, width, inv),
+            None => out[..n * width].to_vec(),
         }
     }
 
-    fn softmax(logits: &Tensor) -> Tensor {
-        logits.to_kind(Kind::Float).softmax(-1, Kind::Float)
+    /// Position-0 caches of the prior for the given state rows, chunk by chunk.
+    fn prior_prefixes(&self, states: &[f32], rows: &[usize]) -> Cache {
+        let o = self.obs_dim();
+        let parts = rows
+            .chunks(self.options.chunk_rows.max(1))
+            .map(|c| self.prior.first(&pick(states, o, c), false).1)
+            .collect();
+        Cache::concat(parts).expect("at least one row")
     }
 
     /// p(z | s): states [n, obs_dim] → [n, K].
     pub fn code_probs(&self, states: &[f32]) -> Result<Vec<f32>, ModelError> {
         let n = self.check_states(states)?;
-        let (rows, inverse) = self.rows(states, &[]);
-        let s = self.state_tensor(states, &rows);
-        let prior = &self.checkpoint.prior;
-        let probs = tch::no_grad(|| {
-            self.chunked(rows.len() as i64, |a, len| {
-                Self::softmax(&prior.first(&s.narrow(0, a, len)).0)
-            })
-        });
-        self.count(n, rows.len() as i64, 0);
-        to_vec(&self.expand(probs, &inverse))
+        let (rows, inverse, real) = self.rows(states, &[]);
+        let o = self.obs_dim();
+        let probs = self.chunked(&rows, |c| self.prior.first(&pick(states, o, c), true).0);
+        self.count(n, real, 0);
+        Ok(Self::expand(&probs, self.codebook_size(), &inverse, n))
     }
 
     /// p(z' | z, s): states [n, obs_dim], codes [n] → [n, K].
     pub fn outcome_probs(&self, states: &[f32], codes: &[u32]) -> Result<Vec<f32>, ModelError> {
         let n = self.check_states(states)?;
         self.check_codes("codes", codes, n)?;
-        let (rows, inverse) = self.rows(states, &[codes]);
-        let prior = &self.checkpoint.prior;
-        let z = self.code_tensor(codes, &rows);
-        let (probs, tokens) = tch::no_grad(|| {
-            if self.options.share_prefixes {
-                // Position 0 once per distinct state, then one position per row.
-                let (prefix_rows, of_row) =
-                    distinct(rows.iter().map(|&r| self.key(states, &[], r as usize)));
-                let s_prefix = self.state_tensor(
-                    states,
-                    &prefix_rows
-                        .iter()
-                        .map(|&p| rows[p as usize])
-                        .collect::<Vec<_>>(),
-                );
-                let caches: Vec<KvCache> = (0..prefix_rows.len() as i64)
-                    .step_by(self.options.chunk_rows.max(1))
-                    .map(|a| {
-                        prior
-                            .first(&s_prefix.narrow(
-                                0,
-                                a,
-                                (self.options.chunk_rows as i64).min(prefix_rows.len() as i64 - a),
-                            ))
-                            .1
-                    })
-                    .collect();
-                let cache = concat_caches(caches);
-                let s = self.state_tensor(states, &rows);
-                let of_row = Tensor::from_slice(&of_row).to_device(self.device);
-                let p = self.chunked(rows.len() as i64, |a, len| {
-                    let c = cache.gather(&of_row.narrow(0, a, len));
-                    Self::softmax(&prior.second(&z.narrow(0, a, len), &s.narrow(0, a, len), &c))
-                });
-                (p, prefix_rows.len() as i64 + rows.len() as i64)
-            } else {
-                let s = self.state_tensor(states, &rows);
-                let z = z.view([-1, 1]);
-                let p = self.chunked(rows.len() as i64, |a, len| {
-                    Self::softmax(
-                        &prior
-                            .logits(Some(&z.narrow(0, a, len)), &s.narrow(0, a, len), false)
-                            .select(1, 1),
-                    )
-                });
-                (p, 2 * rows.len() as i64)
-            }
-        });
+        let (rows, inverse, real) = self.rows(states, &[codes]);
+        let o = self.obs_dim();
+        let (probs, tokens) = if self.options.share_prefixes {
+            // Position 0 once per distinct state, then one position per row.
+            let (prefixes, of_row) = distinct(rows.iter().map(|&r| self.key(states, &[], r)));
+            let n_prefixes = prefixes.len();
+            let prefix_states = padded(prefixes.iter().map(|&p| rows[p]).collect());
+            let cache = self.prior_prefixes(states, &prefix_states);
+            let mut start = 0;
+            let probs = self.chunked(&rows, |c| {
+                let of = &of_row[start..start + c.len()];
+                start += c.len();
+                self.prior
+                    .second(&pick(codes, 1, c), &pick(states, o, c), &cache, of)
+            });
+            (probs, n_prefixes + real)
+        } else {
+            let probs = self.chunked(&rows, |c| {
+                let s = pick(states, o, c);
+                let past = self.prior.first(&s, false).1;
+                let own: Vec<usize> = (0..c.len()).collect();
+                self.prior.second(&pick(codes, 1, c), &s, &past, &own)
+            });
+            (probs, 2 * real)
+        };
         self.count(n, tokens, 0);
-        to_vec(&self.expand(probs, &inverse))
+        Ok(Self::expand(&probs, self.codebook_size(), &inverse, n))
     }
 
     /// Decodes (s, z) or (s, z, z') rows.
@@ -372,99 +351,82 @@ impl InferenceModel {
         if let Some(out) = outcomes {
             self.check_codes("outcomes", out, n)?;
         }
-        let shape = self.checkpoint.manifest.shape;
-        let (o, m) = (shape.obs_dim as i64, shape.macro_dim() as i64);
-        let vqvae = &self.checkpoint.vqvae;
-        let chunk = self.options.chunk_rows.max(1) as i64;
-        let (token0, token1, tokens) = tch::no_grad(|| match outcomes {
+        let o = self.obs_dim();
+        let od = self.decoder.output_dim();
+        let dec = &self.decoder;
+        let (token0, token1, tokens) = match outcomes {
             None => {
-                let (rows, inverse) = self.rows(states, &[codes]);
-                let s = self.state_tensor(states, &rows);
-                let z = self.code_tensor(codes, &rows);
-                let t0 = self.chunked(rows.len() as i64, |a, len| {
-                    vqvae
-                        .decode_first(&s.narrow(0, a, len), &z.narrow(0, a, len))
-                        .0
+                let (rows, inverse, real) = self.rows(states, &[codes]);
+                let t0 = self.chunked(&rows, |c| {
+                    dec.first(&pick(states, o, c), &pick(codes, 1, c)).0
                 });
-                (self.expand(t0, &inverse), None, rows.len() as i64)
+                (Self::expand(&t0, od, &inverse, n), None, real)
             }
             Some(outs) => {
-                let (rows, inverse) = self.rows(states, &[codes, outs]);
-                let s = self.state_tensor(states, &rows);
-                let z = self.code_tensor(codes, &rows);
-                let z1 = self.code_tensor(outs, &rows);
+                let (rows, inverse, real) = self.rows(states, &[codes, outs]);
                 if self.options.share_prefixes {
                     // Token 0 once per distinct (s, z), token 1 per row from its prefix's cache.
-                    let (prefix_rows, of_row) =
-                        distinct(rows.iter().map(|&r| self.key(states, &[codes], r as usize)));
-                    let orig: Vec<i64> = prefix_rows.iter().map(|&p| rows[p as usize]).collect();
-                    let sp = self.state_tensor(states, &orig);
-                    let zp = self.code_tensor(codes, &orig);
-                    let np = orig.len() as i64;
+                    let (prefixes, of_row) =
+                        distinct(rows.iter().map(|&r| self.key(states, &[codes], r)));
+                    let n_prefixes = prefixes.len();
+                    let prefix_rows = padded(prefixes.iter().map(|&p| rows[p]).collect());
                     let mut firsts = Vec::new();
                     let mut caches = Vec::new();
-                    for a in (0..np).step_by(chunk as usize) {
-                        let len = chunk.min(np - a);
-                        let (t, c) =
-                            vqvae.decode_first(&sp.narrow(0, a, len), &zp.narrow(0, a, len));
-                        firsts.push(t);
-                        caches.push(c);
+                    for c in prefix_rows.chunks(self.options.chunk_rows.max(1)) {
+                        let (t, cache) = dec.first(&pick(states, o, c), &pick(codes, 1, c));
+                        firsts.extend(t);
+                        caches.push(cache);
                     }
-                    let t0p = Tensor::cat(&firsts, 0);
-                    let cache = concat_caches(caches);
-                    let of_row = Tensor::from_slice(&of_row).to_device(self.device);
-                    let t1 = self.chunked(rows.len() as i64, |a, len| {
-                        let c = cache.gather(&of_row.narrow(0, a, len));
-                        vqvae.decode_second(&s.narrow(0, a, len), &z1.narrow(0, a, len), &c)
+                    let cache = Cache::concat(caches).expect("at least one row");
+                    let mut start = 0;
+                    let t1 = self.chunked(&rows, |c| {
+                        let of = &of_row[start..start + c.len()];
+                        start += c.len();
+                        dec.second(&pick(states, o, c), &pick(outs, 1, c), &cache, of)
                     });
-                    let t0 = t0p.index_select(0, &of_row);
+                    let t0 = pick(&firsts, od, &of_row);
                     (
-                        self.expand(t0, &inverse),
-                        Some(self.expand(t1, &inverse)),
-                        np + rows.len() as i64,
+                        Self::expand(&t0, od, &inverse, n),
+                        Some(Self::expand(&t1, od, &inverse, n)),
+                        n_prefixes + real,
                     )
                 } else {
-                    let zz = Tensor::stack(&[z, z1], 1);
-                    let out = self.chunked(rows.len() as i64, |a, len| {
-                        vqvae.decode_codes(&s.narrow(0, a, len), &zz.narrow(0, a, len))
+                    let mut t0 = Vec::new();
+                    let t1 = self.chunked(&rows, |c| {
+                        let s = pick(states, o, c);
+                        let (first, past) = dec.first(&s, &pick(codes, 1, c));
+                        t0.extend(first);
+                        let own: Vec<usize> = (0..c.len()).collect();
+                        dec.second(&s, &pick(outs, 1, c), &past, &own)
                     });
-                    let t0 = self.expand(out.select(1, 0), &inverse);
-                    let t1 = self.expand(out.select(1, 1), &inverse);
-                    (t0, Some(t1), 2 * rows.len() as i64)
+                    (
+                        Self::expand(&t0, od, &inverse, n),
+                        Some(Self::expand(&t1, od, &inverse, n)),
+                        2 * real,
+                    )
                 }
             }
-        });
+        };
         self.count(n, 0, tokens);
+        let shape = self.checkpoint.manifest.shape;
+        let m = shape.macro_dim();
+        let column = |rows: &[f32], at: usize, len: usize| -> Vec<f32> {
+            rows.chunks_exact(od)
+                .flat_map(|r| r[at..at + len].iter().copied())
+                .collect()
+        };
         let norm = &self.checkpoint.manifest.normalization;
         let mut decoded = Decoded {
-            r0: to_vec(&token0.select(-1, 0))?,
-            s0: to_vec(&token0.narrow(-1, 1, o))?,
-            macro0: norm.denormalize_actions(&to_vec(&token0.narrow(-1, 1 + o, m))?),
+            r0: column(&token0, 0, 1),
+            s0: column(&token0, 1, o),
+            macro0: norm.denormalize_actions(&column(&token0, 1 + o, m)),
             ..Default::default()
         };
         if let Some(token1) = token1 {
-            decoded.r1 = to_vec(&token1.select(-1, 0))?;
-            decoded.s1 = to_vec(&token1.narrow(-1, 1, o))?;
-            decoded.p_term = to_vec(&token1.select(-1, 1 + o + m))?;
+            decoded.r1 = column(&token1, 0, 1);
+            decoded.s1 = column(&token1, 1, o);
+            decoded.p_term = column(&token1, 1 + o + m, 1);
         }
         Ok(decoded)
-    }
-}
-
-fn concat_caches(mut parts: Vec<KvCache>) -> KvCache {
-    if parts.len() == 1 {
-        if let Some(only) = parts.pop() {
-            return only;
-        }
-    }
-    let layers = parts.first().map_or(0, |p| p.layers.len());
-    KvCache {
-        layers: (0..layers)
-            .map(|l| {
-                let ks: Vec<&Tensor> = parts.iter().map(|p| &p.layers[l].0).collect();
-                let vs: Vec<&Tensor> = parts.iter().map(|p| &p.layers[l].1).collect();
-                (Tensor::cat(&ks, 0), Tensor::cat(&vs, 0))
-            })
-            .collect(),
     }
 }

@@ -7,6 +7,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod dataset;
+pub mod engine;
 pub mod inference;
 pub mod measure;
 pub mod prior;

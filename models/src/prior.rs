@@ -4,19 +4,19 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use crate::config::{ModelConfig, TokenShape};
-use crate::transformer::{layer_norm, linear, positions, KvCache, Stack};
+use crate::transformer::{layer_norm, linear, positions, Stack};
 
 #[derive(Debug)]
 pub struct Prior {
     pub config: ModelConfig,
     pub shape: TokenShape,
     /// [K, E] code embeddings.
-    tok_emb: Tensor,
-    pos_emb: Tensor,
-    state_emb: nn::Linear,
-    blocks: Stack,
-    ln: nn::LayerNorm,
-    head: nn::Linear,
+    pub(crate) tok_emb: Tensor,
+    pub(crate) pos_emb: Tensor,
+    pub(crate) state_emb: nn::Linear,
+    pub(crate) blocks: Stack,
+    pub(crate) ln: nn::LayerNorm,
+    pub(crate) head: nn::Linear,
 }
 
 impl Prior {
@@ -68,33 +68,6 @@ impl Prior {
             .dropout(self.config.dropout, train);
         self.head
             .forward(&self.ln.forward(&self.blocks.forward(&h, train)))
-    }
-
-    /// Position 0 alone (inference): logits of p(z | s) [B, K] and the cache to extend it.
-    pub fn first(&self, state: &Tensor) -> (Tensor, KvCache) {
-        let b = state.size()[0];
-        let h = self
-            .pos_emb
-            .narrow(0, 0, 1)
-            .unsqueeze(0)
-            .expand([b, 1, -1], false)
-            + self.state_emb.forward(state).unsqueeze(1);
-        let (out, cache) = self.blocks.step(&h, None);
-        (
-            self.head.forward(&self.ln.forward(&out)).squeeze_dim(1),
-            cache,
-        )
-    }
-
-    /// Position 1 given cached position 0 (inference): logits of p(z' | z, s) [B, K] for codes
-    /// z [B] and states [B, O]; `cache` rows must match.
-    pub fn second(&self, codes: &Tensor, state: &Tensor, cache: &KvCache) -> Tensor {
-        let emb = self.tok_emb.index_select(0, codes).unsqueeze(1);
-        let h = emb
-            + self.pos_emb.narrow(0, 1, 1).unsqueeze(0)
-            + self.state_emb.forward(state).unsqueeze(1);
-        let (out, _) = self.blocks.step(&h, Some(cache));
-        self.head.forward(&self.ln.forward(&out)).squeeze_dim(1)
     }
 
     /// Cross-entropy of the codes [B, T] of training windows given their start states [B, O].

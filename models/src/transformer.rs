@@ -31,13 +31,13 @@ pub fn layer_norm(path: nn::Path, width: usize) -> nn::LayerNorm {
 
 #[derive(Debug)]
 pub struct Block {
-    ln1: nn::LayerNorm,
-    qkv: nn::Linear,
-    proj: nn::Linear,
-    ln2: nn::LayerNorm,
-    fc: nn::Linear,
-    out: nn::Linear,
-    heads: i64,
+    pub(crate) ln1: nn::LayerNorm,
+    pub(crate) qkv: nn::Linear,
+    pub(crate) proj: nn::Linear,
+    pub(crate) ln2: nn::LayerNorm,
+    pub(crate) fc: nn::Linear,
+    pub(crate) out: nn::Linear,
+    pub(crate) heads: i64,
     dropout: f64,
 }
 
@@ -76,60 +76,10 @@ impl Block {
     }
 }
 
-impl Block {
-    /// Inference over one new position per row, attending to the cached keys and values of the
-    /// row's earlier positions: x [B, 1, E], past (k, v) [B, heads, t, E/heads] or none.
-    /// Returns the output [B, 1, E] and the keys and values including the new position.
-    pub fn step(&self, x: &Tensor, past: Option<(&Tensor, &Tensor)>) -> (Tensor, Tensor, Tensor) {
-        let size = x.size();
-        let (b, e) = (size[0], size[2]);
-        let h = self.ln1.forward(x);
-        let qkv = self
-            .qkv
-            .forward(&h)
-            .view([b, 1, 3, self.heads, e / self.heads])
-            .permute([2, 0, 3, 1, 4]);
-        let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
-        let (k, v) = match past {
-            Some((pk, pv)) => (Tensor::cat(&[pk, &k], 2), Tensor::cat(&[pv, &v], 2)),
-            None => (k, v),
-        };
-        // The new position sees every cached one: no mask.
-        let att = Tensor::scaled_dot_product_attention::<Tensor>(
-            &q, &k, &v, None, 0.0, false, None, false,
-        );
-        let att = att.transpose(1, 2).contiguous().view([b, 1, e]);
-        let x = x + self.proj.forward(&att);
-        let y = &x
-            + self
-                .out
-                .forward(&self.fc.forward(&self.ln2.forward(&x)).gelu("none"));
-        (y, k, v)
-    }
-}
-
-/// Per-layer keys and values of the positions computed so far: [rows, heads, t, E/heads] each.
-pub struct KvCache {
-    pub layers: Vec<(Tensor, Tensor)>,
-}
-
-impl KvCache {
-    /// The cache rows of `index` [n] (int64), for rows that extend those prefixes.
-    pub fn gather(&self, index: &Tensor) -> KvCache {
-        KvCache {
-            layers: self
-                .layers
-                .iter()
-                .map(|(k, v)| (k.index_select(0, index), v.index_select(0, index)))
-                .collect(),
-        }
-    }
-}
-
 /// A stack of blocks.
 #[derive(Debug)]
 pub struct Stack {
-    blocks: Vec<Block>,
+    pub(crate) blocks: Vec<Block>,
 }
 
 impl Stack {
@@ -144,19 +94,6 @@ impl Stack {
         self.blocks
             .iter()
             .fold(x.shallow_clone(), |h, b| b.forward(&h, train))
-    }
-
-    /// One new position per row (see [`Block::step`]): x [B, 1, E] → ([B, 1, E], the cache with it).
-    pub fn step(&self, x: &Tensor, past: Option<&KvCache>) -> (Tensor, KvCache) {
-        let mut h = x.shallow_clone();
-        let mut layers = Vec::with_capacity(self.blocks.len());
-        for (i, block) in self.blocks.iter().enumerate() {
-            let p = past.map(|c| (&c.layers[i].0, &c.layers[i].1));
-            let (y, k, v) = block.step(&h, p);
-            h = y;
-            layers.push((k, v));
-        }
-        (h, KvCache { layers })
     }
 }
 

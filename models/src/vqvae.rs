@@ -4,7 +4,7 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use crate::config::{ModelConfig, TokenShape};
-use crate::transformer::{layer_norm, linear, positions, KvCache, Stack};
+use crate::transformer::{layer_norm, linear, positions, Stack};
 
 /// Which norm the alignment term ‖ze(x_mask) − ze(x)‖ uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -158,11 +158,11 @@ pub struct VqVae {
     encoder: Stack,
     cast: nn::Linear,
     pub codebook: Codebook,
-    mix: nn::Linear,
-    dec_pos: Tensor,
-    decoder: Stack,
-    ln: nn::LayerNorm,
-    predict: nn::Linear,
+    pub(crate) mix: nn::Linear,
+    pub(crate) dec_pos: Tensor,
+    pub(crate) decoder: Stack,
+    pub(crate) ln: nn::LayerNorm,
+    pub(crate) predict: nn::Linear,
 }
 
 /// Every term of the training loss, as tensors (scalars) so that `total` can be back-propagated.
@@ -263,41 +263,6 @@ impl VqVae {
         let actions = out.narrow(-1, 1 + o, d - 1 - o);
         let p_term = out.narrow(-1, d, 1).sigmoid();
         Tensor::cat(&[ret, states, actions, p_term], -1)
-    }
-
-    /// The head of the decoder on hidden states [B, t, E] whose conditioning states are s [B, O].
-    fn head(&self, hidden: &Tensor, state: &Tensor) -> Tensor {
-        let o = self.shape.obs_dim as i64;
-        let d = self.shape.token_dim() as i64;
-        let out = self.predict.forward(&self.ln.forward(hidden));
-        let ret = out.narrow(-1, 0, 1);
-        let states = out.narrow(-1, 1, o) + state.unsqueeze(1);
-        let actions = out.narrow(-1, 1 + o, d - 1 - o);
-        let p_term = out.narrow(-1, d, 1).sigmoid();
-        Tensor::cat(&[ret, states, actions, p_term], -1)
-    }
-
-    /// Token 0 alone (inference): decoded [B, output_dim] of codes z [B] from states [B, O],
-    /// and the cache to extend it with an outcome.
-    pub fn decode_first(&self, state: &Tensor, codes: &Tensor) -> (Tensor, KvCache) {
-        let zq = self.codebook.lookup(codes).unsqueeze(1);
-        let h = self
-            .mix
-            .forward(&Tensor::cat(&[state.unsqueeze(1), zq], -1))
-            + self.dec_pos.narrow(0, 0, 1);
-        let (out, cache) = self.decoder.step(&h, None);
-        (self.head(&out, state).squeeze_dim(1), cache)
-    }
-
-    /// Token 1 given cached token 0 (inference): decoded [B, output_dim] of outcomes z' [B].
-    pub fn decode_second(&self, state: &Tensor, outcomes: &Tensor, cache: &KvCache) -> Tensor {
-        let zq = self.codebook.lookup(outcomes).unsqueeze(1);
-        let h = self
-            .mix
-            .forward(&Tensor::cat(&[state.unsqueeze(1), zq], -1))
-            + self.dec_pos.narrow(0, 1, 1);
-        let (out, _) = self.decoder.step(&h, Some(cache));
-        self.head(&out, state).squeeze_dim(1)
     }
 
     /// Decode code indices [B, T'] from states [B, O].

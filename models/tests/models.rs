@@ -378,3 +378,84 @@ fn shared_prefixes_and_merged_duplicates_compute_the_same_values_with_fewer_toke
     assert!(q.decoder_tokens * 3 < f.decoder_tokens, "{q:?} vs {f:?}");
     assert!(q.prior_tokens * 4 < f.prior_tokens, "{q:?} vs {f:?}");
 }
+
+#[test]
+fn the_inference_engine_matches_the_training_graph() {
+    use lmap_models::inference::{InferenceOptions, Precision};
+    use tch::{Kind, Tensor};
+    let dir = tempfile::tempdir().unwrap();
+    let (_, manifest) = train_tiny(dir.path(), 30, 30);
+    let (o, k) = (manifest.shape.obs_dim, manifest.model.codebook_size);
+    let (states, codes, outcomes) = repeated_rows(o, k as u32);
+    let n = codes.len() as i64;
+    let worst = |a: &[f32], b: &[f32]| {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    let flat =
+        |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).contiguous().view([-1])).unwrap();
+    for (options, tol) in [
+        (InferenceOptions::full_work(), 1e-4),
+        (InferenceOptions::default(), 1e-4),
+        (
+            InferenceOptions {
+                precision: Precision::Bf16,
+                ..Default::default()
+            },
+            0.1,
+        ),
+    ] {
+        let model = lmap_models::InferenceModel::with_options(
+            Checkpoint::load(dir.path(), Device::Cpu).unwrap(),
+            options,
+        );
+        let ck = &model.checkpoint;
+        let s = Tensor::from_slice(&states).view([n, o as i64]);
+        let z = Tensor::from_slice(&codes.iter().map(|&c| c as i64).collect::<Vec<_>>());
+        let z1 = Tensor::from_slice(&outcomes.iter().map(|&c| c as i64).collect::<Vec<_>>());
+        let (p0, p1, dec) = tch::no_grad(|| {
+            let logits = ck.prior.logits(Some(&z.view([n, 1])), &s, false);
+            let dec = ck.vqvae.decode_codes(&s, &Tensor::stack(&[&z, &z1], 1));
+            (
+                flat(logits.select(1, 0).softmax(-1, Kind::Float)),
+                flat(logits.select(1, 1).softmax(-1, Kind::Float)),
+                dec,
+            )
+        });
+        let what = format!("{options:?}");
+        assert!(
+            worst(&model.code_probs(&states).unwrap(), &p0) <= tol,
+            "p(z|s) {what}"
+        );
+        assert!(
+            worst(&model.outcome_probs(&states, &codes).unwrap(), &p1) <= tol,
+            "p(z'|z,s) {what}"
+        );
+        let d = model.decode(&states, &codes, Some(&outcomes)).unwrap();
+        let m = manifest.shape.macro_dim() as i64;
+        let token = |t: i64| dec.select(1, t);
+        let norm = &manifest.normalization;
+        for (got, want, name) in [
+            (d.r0.clone(), flat(token(0).select(-1, 0)), "r0"),
+            (d.s0.clone(), flat(token(0).narrow(-1, 1, o as i64)), "s0"),
+            (
+                d.macro0.clone(),
+                norm.denormalize_actions(&flat(token(0).narrow(-1, 1 + o as i64, m))),
+                "macro0",
+            ),
+            (d.r1.clone(), flat(token(1).select(-1, 0)), "r1"),
+            (d.s1.clone(), flat(token(1).narrow(-1, 1, o as i64)), "s1"),
+            (
+                d.p_term.clone(),
+                flat(token(1).select(-1, 1 + o as i64 + m)),
+                "p_term",
+            ),
+        ] {
+            let w = worst(&got, &want);
+            assert!(w <= 5.0 * tol, "{name} {what}: max difference {w}");
+        }
+    }
+}

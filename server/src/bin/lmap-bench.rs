@@ -62,6 +62,8 @@ enum Command {
         states: usize,
         #[arg(long, default_value_t = 3)]
         depth: u32,
+        #[command(flatten)]
+        lean: Lean,
     },
     /// The official planner's work done step by step cheaper, side by side in one run.
     Speedup {
@@ -76,6 +78,11 @@ enum Command {
         /// Wall-clock cap per configuration, seconds (at least two decisions are timed).
         #[arg(long, default_value_t = 20.0)]
         max_seconds: f64,
+        /// Only these configuration steps (1 = fp32 same work … 5 = budget-aware), e.g. for profiling.
+        #[arg(long, value_delimiter = ',')]
+        only: Vec<usize>,
+        #[command(flatten)]
+        lean: Lean,
     },
 }
 
@@ -159,6 +166,9 @@ fn planner_bench(
                     times.sort_by(|a, b| a.total_cmp(b));
                     let model_s = d.stats.model_time.as_secs_f64();
                     let c = &d.stats.model_calls;
+                    if std::env::var("LMAP_BENCH_DEBUG").is_ok() {
+                        eprintln!("{:?} {:?}", c, d.stats.model_time);
+                    }
                     let calls = c.code_probs.calls
                         + c.outcome_probs.calls
                         + c.decode_one.calls
@@ -259,7 +269,18 @@ struct Step {
     planner: PlannerConfig,
 }
 
-fn steps(depth: u32) -> Vec<Step> {
+/// The budget-aware step's planner settings.
+#[derive(clap::Args, Debug, Clone, Copy)]
+struct Lean {
+    /// Budget-aware step: levels pre-constructed before the search expands online.
+    #[arg(long, default_value_t = 2)]
+    prebuild: u32,
+    /// Budget-aware step: leaves selected per round of iterations.
+    #[arg(long, default_value_t = 16)]
+    leaf_batch: u32,
+}
+
+fn steps(depth: u32, lean: Lean) -> Vec<Step> {
     let official = PlannerConfig {
         depth,
         compat: Compat::Official,
@@ -278,12 +299,11 @@ fn steps(depth: u32) -> Vec<Step> {
         precision: Precision::Bf16,
         ..merged
     };
-    // Budget-aware: pre-construct the root and its children's states, let 100 iterations (16
-    // leaves a round) expand the rest online.
+    // Budget-aware: pre-construct the first levels, let 100 iterations expand the rest online.
     let lean = PlannerConfig {
         depth,
-        prebuild_depth: 2,
-        leaf_batch: 16,
+        prebuild_depth: lean.prebuild,
+        leaf_batch: lean.leaf_batch,
         ..Default::default()
     };
     vec![
@@ -315,7 +335,14 @@ fn steps(depth: u32) -> Vec<Step> {
     ]
 }
 
-fn speedup_bench(widths: &[usize], depths: &[u32], reps: usize, max_seconds: f64) -> Result<()> {
+fn speedup_bench(
+    widths: &[usize],
+    depths: &[u32],
+    reps: usize,
+    max_seconds: f64,
+    only: &[usize],
+    lean: Lean,
+) -> Result<()> {
     println!("lmap-bench speedup: the official planner's decision, step by step cheaper (one run, 1 thread)");
     println!("official settings M=16 λ=0.5 N=4 B=4 μ=0.5, 100 iterations, cold trees, random-init hopper models");
     println!(
@@ -333,7 +360,7 @@ fn speedup_bench(widths: &[usize], depths: &[u32], reps: usize, max_seconds: f64
             + 2.0 * e * 22.0;
         println!("\n== width {width} (4 layers, K 512): matmul peak fp32 {peak32:.0} GFLOP/s, bf16 {peak16:.0} GFLOP/s ([512×{width}]×[{width}×{}])", 4 * width);
         println!(
-            "{:>2} {:<26} | {:>8} {:>8} {:>8} | {:>8} {:>9} {:>7} | {:>9} {:>9} | {:>7}",
+            "{:>2} {:<26} | {:>8} {:>8} {:>8} | {:>8} {:>9} {:>7} {:>6} | {:>9} {:>9} | {:>7}",
             "D",
             "configuration",
             "prior",
@@ -342,12 +369,16 @@ fn speedup_bench(widths: &[usize], depths: &[u32], reps: usize, max_seconds: f64
             "GFLOP/s",
             "% peak",
             "rows",
+            "calls",
             "median ms",
             "p99 ms",
             "× official"
         );
         for &depth in depths {
-            for step in steps(depth) {
+            for (i, step) in steps(depth, lean).into_iter().enumerate() {
+                if !only.is_empty() && !only.contains(&(i + 1)) {
+                    continue;
+                }
                 let ckpt = Checkpoint::untrained(hopper_manifest(model.clone()), Device::Cpu)?;
                 let mut eval =
                     ModelEvaluator::new(InferenceModel::with_options(ckpt, step.options));
@@ -376,9 +407,17 @@ fn speedup_bench(widths: &[usize], depths: &[u32], reps: usize, max_seconds: f64
                     }
                     warmed = true;
                     times.push(secs);
+                    let c = &d.stats.model_calls;
+                    if std::env::var("LMAP_BENCH_DEBUG").is_ok() {
+                        eprintln!("{:?} {:?}", c, d.stats.model_time);
+                    }
                     work.push((
                         eval.model.counters(),
-                        d.stats.model_calls.decode_two.rows + d.stats.model_calls.decode_one.rows,
+                        c.decode_two.rows + c.decode_one.rows,
+                        c.code_probs.calls
+                            + c.outcome_probs.calls
+                            + c.decode_one.calls
+                            + c.decode_two.calls,
                     ));
                     model_s.push(d.stats.model_time.as_secs_f64());
                 }
@@ -387,6 +426,7 @@ fn speedup_bench(widths: &[usize], depths: &[u32], reps: usize, max_seconds: f64
                 let prior = work.iter().map(|w| w.0.prior_tokens as f64).sum::<f64>() / n;
                 let dec = work.iter().map(|w| w.0.decoder_tokens as f64).sum::<f64>() / n;
                 let rows = work.iter().map(|w| w.1 as f64).sum::<f64>() / n;
+                let calls = work.iter().map(|w| w.2 as f64).sum::<f64>() / n;
                 let flop = prior * prior_tok + dec * dec_tok;
                 let ms = model_s.iter().sum::<f64>() / n;
                 let peak = if step.options.precision == Precision::Bf16 {
@@ -399,7 +439,7 @@ fn speedup_bench(widths: &[usize], depths: &[u32], reps: usize, max_seconds: f64
                     .map(|o| format!("{:>6.1}×", o / median))
                     .unwrap_or_else(|| "-".into());
                 println!(
-                    "{depth:>2} {:<26} | {prior:>8.0} {dec:>8.0} {:>8.2} | {:>8.1} {:>8.0}% {rows:>7.0} | {:>9.1} {:>9.1} | {ratio:>7}",
+                    "{depth:>2} {:<26} | {prior:>8.0} {dec:>8.0} {:>8.2} | {:>8.1} {:>8.0}% {rows:>7.0} {calls:>6.0} | {:>9.1} {:>9.1} | {ratio:>7}",
                     step.name,
                     flop / 1e9,
                     flop / ms / 1e9,
@@ -418,6 +458,7 @@ fn quality_bench(
     data: &std::path::Path,
     n: usize,
     depth: u32,
+    lean: Lean,
 ) -> Result<()> {
     let manifest = lmap_models::checkpoint::read_manifest(dir)?;
     let raw = lmap_models::RawDataset::read_hdf5(data, manifest.env.max_path_length)?;
@@ -453,7 +494,7 @@ fn quality_bench(
         }
         Ok((out, t.elapsed().as_secs_f64() / states.len() as f64))
     };
-    let configs = steps(depth);
+    let configs = steps(depth, lean);
     let (reference, ref_s) = run(configs[0].options, &configs[0].planner, 0)?;
     let agree = |a: &[Decision], b: &[Decision]| -> (f64, f64, f64) {
         let same =
@@ -562,12 +603,15 @@ fn main() -> Result<()> {
             data,
             states,
             depth,
-        } => quality_bench(&checkpoint, &data, states, depth),
+            lean,
+        } => quality_bench(&checkpoint, &data, states, depth, lean),
         Command::Speedup {
             widths,
             depths,
             reps,
             max_seconds,
-        } => speedup_bench(&widths, &depths, reps, max_seconds),
+            only,
+            lean,
+        } => speedup_bench(&widths, &depths, reps, max_seconds, &only, lean),
     }
 }
