@@ -2,20 +2,21 @@
 //!
 //! The planner asks for position 0 or 1 of a window, tens to hundreds of rows at a time. Run as
 //! libtorch tensor operations, a block step is some twenty kernels on small tensors, and their
-//! fixed costs (dispatch, allocation, a per-row, per-head product inside the attention kernel)
-//! cost more than the matrix work itself (issue #7's profile). Here only the matrix products
-//! (and GELU, in place on one of them) go to libtorch, in bf16 (AMX) or fp32; layer norms,
-//! attention over the window's two positions, residuals and embeddings are loops over the rows
-//! that read the products' outputs where they lie and write the next product's input at its
-//! precision. The residual stream and everything the search reads are `f32`.
+//! fixed costs (dispatch, allocation, a matrix-library plan per call, a per-row, per-head product
+//! inside the attention kernel) cost more than the matrix work itself (issue #7's profile). Here
+//! the matrix products are MKL's BLAS calls (bf16 with f32 results on AMX, or fp32), writing
+//! into and accumulating onto the row buffers directly; layer norms, GELU, softmax, attention
+//! over the window's two positions and embeddings are loops over the rows that write the next
+//! product's input at its precision. The residual stream and everything the search reads are
+//! `f32`.
 //!
-//! A prefix cache is the first pass's qkv products: the second pass reads a row's position-0
-//! keys and values through the row's prefix index, so extending a prefix copies nothing.
+//! A prefix cache is the first pass's qkv rows: the second pass reads a row's position-0 keys
+//! and values through the row's prefix index, so extending a prefix copies nothing.
 //!
 //! The training graph ([`crate::prior::Prior::logits`], [`crate::vqvae::VqVae::decode_codes`]) is
 //! the reference: the tests hold these passes to it.
 
-use tch::{nn, Device, Kind, Tensor};
+use tch::{nn, Kind, Tensor};
 
 use crate::config::TokenShape;
 use crate::prior::Prior;
@@ -30,88 +31,176 @@ fn floats(t: &Tensor) -> Vec<f32> {
         .expect("a float tensor converts to Vec<f32>")
 }
 
-/// An element of a matrix product's input or output: f32, or bf16 as its 16 bits.
+// MKL's BLAS, inside libtorch_cpu (the pinned x86-64 wheel is built with MKL): row-major
+// products with f32 outputs accumulated in place, which libtorch's tensor API cannot give.
+extern "C" {
+    fn cblas_gemm_bf16bf16f32(
+        layout: i32,
+        transa: i32,
+        transb: i32,
+        m: i32,
+        n: i32,
+        k: i32,
+        alpha: f32,
+        a: *const u16,
+        lda: i32,
+        b: *const u16,
+        ldb: i32,
+        beta: f32,
+        c: *mut f32,
+        ldc: i32,
+    );
+    fn sgemm_(
+        transa: *const u8,
+        transb: *const u8,
+        m: *const i32,
+        n: *const i32,
+        k: *const i32,
+        alpha: *const f32,
+        a: *const f32,
+        lda: *const i32,
+        b: *const f32,
+        ldb: *const i32,
+        beta: *const f32,
+        c: *mut f32,
+        ldc: *const i32,
+    );
+}
+
+const ROW_MAJOR: i32 = 101;
+const NO_TRANS: i32 = 111;
+const TRANS: i32 = 112;
+
+/// An element of a matrix product's input: f32, or bf16 as its 16 bits.
 trait Elem: Copy + Default {
-    const KIND: Kind;
-    fn load(self) -> f32;
     fn store(f: f32) -> Self;
+    /// c [m, n] (+)= a [m, k] · wᵀ, w [n, k] row-major.
+    ///
+    /// # Safety
+    /// The slices must have the stated lengths (checked by the caller).
+    unsafe fn gemm(
+        a: &[Self],
+        w: &[Self],
+        c: &mut [f32],
+        m: usize,
+        n: usize,
+        k: usize,
+        accumulate: bool,
+    );
 }
 
 impl Elem for f32 {
-    const KIND: Kind = Kind::Float;
-    #[inline(always)]
-    fn load(self) -> f32 {
-        self
-    }
     #[inline(always)]
     fn store(f: f32) -> Self {
         f
     }
+    unsafe fn gemm(
+        a: &[f32],
+        w: &[f32],
+        c: &mut [f32],
+        m: usize,
+        n: usize,
+        k: usize,
+        accumulate: bool,
+    ) {
+        // Column-major BLAS: cᵀ [n, m] = w [n, k] (stored as its transpose) · aᵀ.
+        let (mi, ni, ki) = (n as i32, m as i32, k as i32);
+        let beta = if accumulate { 1.0f32 } else { 0.0 };
+        sgemm_(
+            b"T".as_ptr(),
+            b"N".as_ptr(),
+            &mi,
+            &ni,
+            &ki,
+            &1.0,
+            w.as_ptr(),
+            &ki,
+            a.as_ptr(),
+            &ki,
+            &beta,
+            c.as_mut_ptr(),
+            &mi,
+        );
+    }
 }
 
+/// bf16 bits; MKL reads them through the slice's pointer.
 #[derive(Clone, Copy, Default)]
-struct Bf16(u16);
+#[repr(transparent)]
+struct Bf16(#[allow(dead_code)] u16);
 
 impl Elem for Bf16 {
-    const KIND: Kind = Kind::BFloat16;
-    #[inline(always)]
-    fn load(self) -> f32 {
-        f32::from_bits((self.0 as u32) << 16)
-    }
     /// Rounded to nearest even, as libtorch converts.
     #[inline(always)]
     fn store(f: f32) -> Self {
         let b = f.to_bits();
         Bf16(((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16)
     }
+    unsafe fn gemm(
+        a: &[Bf16],
+        w: &[Bf16],
+        c: &mut [f32],
+        m: usize,
+        n: usize,
+        k: usize,
+        accumulate: bool,
+    ) {
+        cblas_gemm_bf16bf16f32(
+            ROW_MAJOR,
+            NO_TRANS,
+            TRANS,
+            m as i32,
+            n as i32,
+            k as i32,
+            1.0,
+            a.as_ptr() as *const u16,
+            k as i32,
+            w.as_ptr() as *const u16,
+            k as i32,
+            if accumulate { 1.0 } else { 0.0 },
+            c.as_mut_ptr(),
+            n as i32,
+        );
+    }
 }
 
-/// A product's input rows, owned here and lent to libtorch for the call.
+/// A product's input rows at the engine's precision.
 struct Input<S: Elem> {
     data: Vec<S>,
     rows: usize,
-    width: usize,
 }
 
 impl<S: Elem> Input<S> {
-    fn new(rows: usize, width: usize) -> Self {
+    fn from_f32(x: &[f32], width: usize) -> Self {
         Self {
-            data: vec![S::default(); rows * width],
-            rows,
-            width,
+            data: x.iter().map(|&v| S::store(v)).collect(),
+            rows: x.len() / width,
         }
     }
+}
 
-    /// A tensor over `data`.
-    ///
-    /// SAFETY (of the callers): the tensor must not outlive `self`; every use below ends within
-    /// the product call that takes it.
-    unsafe fn tensor(&self) -> Tensor {
-        Tensor::from_blob(
-            self.data.as_ptr() as *const u8,
-            &[self.rows as i64, self.width as i64],
-            &[],
-            S::KIND,
-            Device::Cpu,
-        )
+/// The weights of one layer at both precisions' layouts: [out, in] row-major, as stored.
+struct Dense {
+    w32: Vec<f32>,
+    w16: Vec<Bf16>,
+    b: Vec<f32>,
+    input: usize,
+    output: usize,
+}
+
+/// The weights at precision S.
+trait Weights<S> {
+    fn weights(&self) -> &[S];
+}
+impl Weights<f32> for Dense {
+    fn weights(&self) -> &[f32] {
+        &self.w32
     }
 }
-
-/// The elements of a contiguous CPU tensor of kind `S::KIND`.
-fn elements<S: Elem>(t: &Tensor) -> &[S] {
-    assert!(t.kind() == S::KIND && t.is_contiguous() && t.device() == Device::Cpu);
-    // SAFETY: checked above: contiguous CPU storage of numel elements of S's layout, borrowed
-    // for as long as `t`.
-    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const S, t.numel()) }
-}
-
-/// A weight [in, out] at the engine's precision, with its bias (added by the consumer of the
-/// output, except where libtorch applies GELU and needs it first).
-struct Dense {
-    w: Tensor,
-    b: Vec<f32>,
-    b_tensor: Option<Tensor>,
-    output: usize,
+impl Weights<Bf16> for Dense {
+    fn weights(&self) -> &[Bf16] {
+        &self.w16
+    }
 }
 
 impl Dense {
@@ -119,59 +208,50 @@ impl Dense {
         Self::from_parts(&l.ws, l.bs.as_ref(), kind)
     }
 
-    /// From a weight [out, in] and an optional bias.
+    /// From a weight [out, in] and an optional bias; only the precision in use is kept.
     fn from_parts(w: &Tensor, b: Option<&Tensor>, kind: Kind) -> Self {
-        let output = w.size()[0] as usize;
+        let size = w.size();
+        let (output, input) = (size[0] as usize, size[1] as usize);
+        let w = floats(w);
+        let (w32, w16) = match kind {
+            Kind::BFloat16 => (Vec::new(), w.iter().map(|&v| Bf16::store(v)).collect()),
+            _ => (w, Vec::new()),
+        };
         Self {
-            w: w.detach()
-                .tr()
-                .contiguous()
-                .to_kind(kind)
-                .to_device(Device::Cpu),
+            w32,
+            w16,
             b: b.map_or(vec![0.0; output], floats),
-            b_tensor: b.map(|b| b.detach().to_kind(kind).to_device(Device::Cpu)),
+            input,
             output,
         }
     }
 
-    /// x·W, without the bias.
-    fn mm(&self, x: &Tensor) -> Tensor {
-        x.mm(&self.w)
+    /// c [rows, out] (+)= x·Wᵀ, without the bias.
+    fn gemm<S: Elem>(&self, x: &Input<S>, c: &mut [f32], accumulate: bool)
+    where
+        Self: Weights<S>,
+    {
+        let w = self.weights();
+        assert!(
+            x.data.len() == x.rows * self.input
+                && c.len() == x.rows * self.output
+                && w.len() == self.input * self.output
+        );
+        // SAFETY: lengths checked above.
+        unsafe { S::gemm(&x.data, w, c, x.rows, self.output, self.input, accumulate) }
     }
 
-    /// GELU(x·W + b), left in libtorch for the next product.
-    fn mm_bias_gelu(&self, x: &Tensor) -> Tensor {
-        let mut y = match &self.b_tensor {
-            Some(b) => b.addmm(x, &self.w),
-            None => x.mm(&self.w),
-        };
-        let _ = y.gelu_("none");
-        y
-    }
-
-    /// softmax(x·W + b) [rows, out] as f32.
-    fn apply_softmax<S: Elem>(&self, x: &Input<S>) -> Vec<f32> {
-        // SAFETY: the borrowed tensor lives only for this product.
-        let xt = unsafe { x.tensor() };
-        let y = match &self.b_tensor {
-            Some(b) => b.addmm(&xt, &self.w),
-            None => xt.mm(&self.w),
-        };
-        let n = x.rows * self.output;
-        let mut out = vec![0f32; n];
-        y.softmax(-1, Kind::Float).copy_data(&mut out, n);
-        out
-    }
-
-    /// x·W + b [rows, out] as f32.
-    fn apply<S: Elem>(&self, x: &Input<S>) -> Vec<f32> {
-        // SAFETY: the borrowed tensor lives only for this product.
-        let y = self.mm(&unsafe { x.tensor() });
-        let mut out = Vec::with_capacity(x.rows * self.output);
-        for row in elements::<S>(&y).chunks_exact(self.output) {
-            out.extend(row.iter().zip(&self.b).map(|(v, b)| v.load() + b));
+    /// x·Wᵀ + b [rows, out].
+    fn apply<S: Elem>(&self, x: &Input<S>) -> Vec<f32>
+    where
+        Self: Weights<S>,
+    {
+        let mut c = Vec::with_capacity(x.rows * self.output);
+        for _ in 0..x.rows {
+            c.extend_from_slice(&self.b);
         }
-        out
+        self.gemm(x, &mut c, true);
+        c
     }
 }
 
@@ -192,19 +272,26 @@ impl Norm {
     /// LayerNorm of every row of x [rows, E], written at the next product's precision.
     fn apply<S: Elem>(&self, x: &[f32]) -> Input<S> {
         let e = self.g.len();
-        let mut out = Input::<S>::new(x.len() / e, e);
+        let mut data = Vec::with_capacity(x.len());
         let mut centred = vec![0f32; e];
-        for (row, o) in x.chunks_exact(e).zip(out.data.chunks_exact_mut(e)) {
+        for row in x.chunks_exact(e) {
             let mean = sum(row) / e as f32;
             for (c, v) in centred.iter_mut().zip(row) {
                 *c = v - mean;
             }
             let inv = 1.0 / (dot(&centred, &centred) / e as f32 + LN_EPS).sqrt();
-            for (((o, &c), &g), &b) in o.iter_mut().zip(&centred).zip(&self.g).zip(&self.b) {
-                *o = S::store(c * inv * g + b);
-            }
+            data.extend(
+                centred
+                    .iter()
+                    .zip(&self.g)
+                    .zip(&self.b)
+                    .map(|((&c, &g), &b)| S::store(c * inv * g + b)),
+            );
         }
-        out
+        Input {
+            data,
+            rows: x.len() / e,
+        }
     }
 }
 
@@ -241,19 +328,114 @@ fn sum(a: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
-/// x += y + b, row by row (y [rows, E] a product's output).
-fn residual<S: Elem>(x: &mut [f32], y: &[S], b: &[f32]) {
-    for (xr, yr) in x.chunks_exact_mut(b.len()).zip(y.chunks_exact(b.len())) {
-        for ((x, y), b) in xr.iter_mut().zip(yr).zip(b) {
-            *x += y.load() + b;
+/// e^x in f32 (relative error about 2e-7 where it does not underflow), in a form that compiles
+/// to vector code: x = n·ln2 + r, e^r by its Taylor polynomial, 2^n by exponent bits.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    // Adding 1.5·2^23 rounds x·log2(e) to the nearest integer n and leaves n in the low
+    // mantissa bits (integer casts from float saturate in Rust, which does not vectorize).
+    let t = x * std::f32::consts::LOG2_E + 12_582_912.0;
+    let n = t - 12_582_912.0;
+    let ni = t.to_bits().wrapping_sub(0x4b40_0000) as i32;
+    let r = (-n).mul_add(1.428_606_8e-6, (-n).mul_add(0.693_145_75, x));
+    let p = horner(
+        r,
+        &[
+            1.0,
+            1.0,
+            0.5,
+            1.0 / 6.0,
+            1.0 / 24.0,
+            1.0 / 120.0,
+            1.0 / 720.0,
+            1.0 / 5040.0,
+        ],
+    );
+    p * f32::from_bits((ni.wrapping_add(127) as u32) << 23)
+}
+
+/// c[0] + x·(c[1] + x·(…)), as fused multiply-adds.
+#[inline(always)]
+fn horner(x: f32, c: &[f32]) -> f32 {
+    c.iter().rev().fold(0.0, |acc, &c| acc.mul_add(x, c))
+}
+
+/// Exact (erf) GELU, erf by Abramowitz & Stegun 7.1.26 (absolute error ≤ 1.5e-7).
+#[inline(always)]
+fn gelu(x: f32) -> f32 {
+    let y = (x * std::f32::consts::FRAC_1_SQRT_2).abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * y);
+    let poly = t * horner(
+        t,
+        &[
+            0.254_829_6,
+            -0.284_496_74,
+            1.421_413_8,
+            -1.453_152,
+            1.061_405_4,
+        ],
+    );
+    let erf = (1.0 - poly * exp(-y * y)).copysign(x);
+    0.5 * x * (1.0 + erf)
+}
+
+/// GELU(h + b) of every row, at the next product's precision.
+fn gelu_rows<S: Elem>(h: &[f32], b: &[f32]) -> Input<S> {
+    #[inline(always)]
+    fn body<S: Elem>(h: &[f32], b: &[f32], data: &mut [S]) {
+        for (o, row) in data.chunks_exact_mut(b.len()).zip(h.chunks_exact(b.len())) {
+            for ((o, &v), &b) in o.iter_mut().zip(row).zip(b) {
+                *o = S::store(gelu(v + b));
+            }
+        }
+    }
+    // The largest elementwise work of a block: 16 lanes where the CPU has them.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn wide<S: Elem>(h: &[f32], b: &[f32], data: &mut [S]) {
+        body(h, b, data)
+    }
+    let mut data = vec![S::default(); h.len()];
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the feature was detected just above.
+        unsafe { wide(h, b, &mut data) };
+    } else {
+        body(h, b, &mut data);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    body(h, b, &mut data);
+    Input {
+        data,
+        rows: h.len() / b.len(),
+    }
+}
+
+/// Softmax of every row of `x` [rows, k], in place.
+fn softmax_rows(x: &mut [f32], k: usize) {
+    for row in x.chunks_exact_mut(k) {
+        let mut lanes = [f32::NEG_INFINITY; LANES];
+        for c in row.chunks(LANES) {
+            for (l, &v) in lanes.iter_mut().zip(c) {
+                *l = l.max(v);
+            }
+        }
+        let m = lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        for v in row.iter_mut() {
+            *v = exp(*v - m);
+        }
+        let z = 1.0 / sum(row);
+        for v in row.iter_mut() {
+            *v *= z;
         }
     }
 }
 
-/// Position 0's keys and values of every layer: the first pass's qkv products [rows, 3E]
-/// (biases not yet added).
+/// Position 0's keys and values of every layer: the first pass's qkv products [rows, 3E] with
+/// their biases.
 pub struct Cache {
-    layers: Vec<Tensor>,
+    layers: Vec<Vec<f32>>,
     rows: usize,
 }
 
@@ -264,16 +446,15 @@ impl Cache {
 
     /// Rows of several caches, in order.
     pub fn concat(parts: Vec<Cache>) -> Option<Cache> {
-        if parts.len() <= 1 {
-            return parts.into_iter().next();
+        let mut it = parts.into_iter();
+        let mut acc = it.next()?;
+        for p in it {
+            for (a, b) in acc.layers.iter_mut().zip(p.layers) {
+                a.extend(b);
+            }
+            acc.rows += p.rows;
         }
-        let layers = (0..parts[0].layers.len())
-            .map(|l| Tensor::cat(&parts.iter().map(|p| &p.layers[l]).collect::<Vec<_>>(), 0))
-            .collect();
-        Some(Cache {
-            layers,
-            rows: parts.iter().map(|p| p.rows).sum(),
-        })
+        Some(acc)
     }
 }
 
@@ -304,74 +485,74 @@ impl FusedBlock {
 
     /// Position 0 (`past` none: it attends to itself only, so its attention output is its own
     /// value) or position 1 (row r's position 0 is row `past.1[r]` of `past.0`): x [rows, E] in
-    /// place. Returns this layer's qkv products, position 0's cache.
-    fn step<S: Elem>(&self, x: &mut [f32], past: Option<(&Tensor, &[usize])>) -> Tensor {
+    /// place. Returns this layer's qkv rows, position 0's cache.
+    fn step<S: Elem>(&self, x: &mut [f32], past: Option<(&[f32], &[usize])>) -> Vec<f32>
+    where
+        Dense: Weights<S>,
+    {
         let e = self.width;
         let rows = x.len() / e;
         let (hs, dh) = (self.heads, e / self.heads);
-        let h = self.ln1.apply::<S>(x);
-        // SAFETY: the borrowed tensor lives only for this product.
-        let qkv = self.qkv.mm(&unsafe { h.tensor() });
-        let cur = elements::<S>(&qkv);
-        let b = &self.qkv.b;
-        let mut att = Input::<S>::new(rows, e);
+        let qkv = self.qkv.apply(&self.ln1.apply::<S>(x));
+        let mut att = Vec::with_capacity(rows * e);
         match past {
             None => {
-                for (o, r) in att.data.chunks_exact_mut(e).zip(cur.chunks_exact(3 * e)) {
-                    for ((o, v), b) in o.iter_mut().zip(&r[2 * e..]).zip(&b[2 * e..]) {
-                        *o = S::store(v.load() + b);
-                    }
+                for r in qkv.chunks_exact(3 * e) {
+                    att.extend(r[2 * e..].iter().map(|&v| S::store(v)));
                 }
             }
-            Some((prefix, of_row)) => {
-                let pre = elements::<S>(prefix);
+            Some((pre, of_row)) => {
                 let scale = 1.0 / (dh as f32).sqrt();
-                let (mut q, mut k0, mut k1) = (vec![0f32; dh], vec![0f32; dh], vec![0f32; dh]);
-                for (r, o) in att.data.chunks_exact_mut(e).enumerate() {
-                    let now = &cur[r * 3 * e..(r + 1) * 3 * e];
+                for (r, now) in qkv.chunks_exact(3 * e).enumerate() {
                     let first = &pre[of_row[r] * 3 * e..(of_row[r] + 1) * 3 * e];
                     for hd in 0..hs {
-                        let at = |src: &[S], part: usize, i: usize| {
-                            src[part * e + hd * dh + i].load() + b[part * e + hd * dh + i]
-                        };
-                        for i in 0..dh {
-                            q[i] = at(now, 0, i);
-                            k0[i] = at(first, 1, i);
-                            k1[i] = at(now, 1, i);
-                        }
-                        // Two positions: softmax(s0, s1) = (1 − σ, σ) with σ = sigmoid(s1 − s0).
-                        let d = (dot(&q, &k1) - dot(&q, &k0)) * scale;
+                        let span = |part: usize| part * e + hd * dh..part * e + (hd + 1) * dh;
+                        let q = &now[span(0)];
+                        // Two positions: softmax(s0, s1) = (1 − σ, σ), σ = sigmoid(s1 − s0).
+                        let d = (dot(q, &now[span(1)]) - dot(q, &first[span(1)])) * scale;
                         let w1 = 1.0 / (1.0 + (-d).exp());
-                        for i in 0..dh {
-                            let (v0, v1) = (at(first, 2, i), at(now, 2, i));
-                            o[hd * dh + i] = S::store(v0 + w1 * (v1 - v0));
-                        }
+                        att.extend(
+                            first[span(2)]
+                                .iter()
+                                .zip(&now[span(2)])
+                                .map(|(&v0, &v1)| S::store(v0 + w1 * (v1 - v0))),
+                        );
                     }
                 }
             }
         }
-        // SAFETY: as above.
-        let y = self.proj.mm(&unsafe { att.tensor() });
-        residual(x, elements::<S>(&y), &self.proj.b);
-        let h2 = self.ln2.apply::<S>(x);
-        // SAFETY: as above.
-        let hidden = self.fc.mm_bias_gelu(&unsafe { h2.tensor() });
-        let y = self.out.mm(&hidden);
-        residual(x, elements::<S>(&y), &self.out.b);
+        let att = Input { data: att, rows };
+        // Residuals: the products accumulate into x, their biases added first.
+        add_rows(x, &self.proj.b);
+        self.proj.gemm(&att, x, true);
+        let mut hidden = vec![0f32; rows * self.fc.output];
+        self.fc.gemm(&self.ln2.apply::<S>(x), &mut hidden, false);
+        let hidden = gelu_rows::<S>(&hidden, &self.fc.b);
+        add_rows(x, &self.out.b);
+        self.out.gemm(&hidden, x, true);
         qkv
+    }
+}
+
+/// x[r] += b for every row r.
+fn add_rows(x: &mut [f32], b: &[f32]) {
+    for row in x.chunks_exact_mut(b.len()) {
+        for (v, b) in row.iter_mut().zip(b) {
+            *v += b;
+        }
     }
 }
 
 struct FusedStack {
     blocks: Vec<FusedBlock>,
-    kind: Kind,
+    bf16: bool,
 }
 
 impl FusedStack {
     fn new(s: &Stack, kind: Kind) -> Self {
         Self {
             blocks: s.blocks.iter().map(|b| FusedBlock::new(b, kind)).collect(),
-            kind,
+            bf16: kind == Kind::BFloat16,
         }
     }
 
@@ -381,9 +562,9 @@ impl FusedStack {
         let layers = self
             .blocks
             .iter()
-            .map(|b| match self.kind {
-                Kind::BFloat16 => b.step::<Bf16>(x, None),
-                _ => b.step::<f32>(x, None),
+            .map(|b| match self.bf16 {
+                true => b.step::<Bf16>(x, None),
+                false => b.step::<f32>(x, None),
             })
             .collect();
         Cache { layers, rows }
@@ -393,38 +574,26 @@ impl FusedStack {
     fn second(&self, x: &mut [f32], cache: &Cache, of_row: &[usize]) {
         for (b, layer) in self.blocks.iter().zip(&cache.layers) {
             // The second position's keys and values are needed by no later pass.
-            let _ = match self.kind {
-                Kind::BFloat16 => b.step::<Bf16>(x, Some((layer, of_row))),
-                _ => b.step::<f32>(x, Some((layer, of_row))),
+            let _ = match self.bf16 {
+                true => b.step::<Bf16>(x, Some((layer, of_row))),
+                false => b.step::<f32>(x, Some((layer, of_row))),
             };
         }
     }
 
-    /// head(ln(x)), softmax applied when `softmax`.
-    fn head(&self, ln: &Norm, x: &[f32], head: &Dense, softmax: bool) -> Vec<f32> {
-        match (self.kind, softmax) {
-            (Kind::BFloat16, false) => head.apply(&ln.apply::<Bf16>(x)),
-            (Kind::BFloat16, true) => head.apply_softmax(&ln.apply::<Bf16>(x)),
-            (_, false) => head.apply(&ln.apply::<f32>(x)),
-            (_, true) => head.apply_softmax(&ln.apply::<f32>(x)),
+    /// d(ln(x)) + b.
+    fn head(&self, ln: &Norm, x: &[f32], d: &Dense) -> Vec<f32> {
+        match self.bf16 {
+            true => d.apply(&ln.apply::<Bf16>(x)),
+            false => d.apply(&ln.apply::<f32>(x)),
         }
     }
 
+    /// d(x) + b of raw rows x [rows, width].
     fn plain(&self, d: &Dense, x: &[f32], width: usize) -> Vec<f32> {
-        let rows = x.len() / width;
-        match self.kind {
-            Kind::BFloat16 => {
-                let mut i = Input::<Bf16>::new(rows, width);
-                for (o, v) in i.data.iter_mut().zip(x) {
-                    *o = Bf16::store(*v);
-                }
-                d.apply(&i)
-            }
-            _ => d.apply(&Input {
-                data: x.to_vec(),
-                rows,
-                width,
-            }),
+        match self.bf16 {
+            true => d.apply(&Input::<Bf16>::from_f32(x, width)),
+            false => d.apply(&Input::<f32>::from_f32(x, width)),
         }
     }
 }
@@ -487,7 +656,9 @@ impl FusedPrior {
     }
 
     fn probs(&self, x: &[f32]) -> Vec<f32> {
-        self.blocks.head(&self.ln, x, &self.head, true)
+        let mut logits = self.blocks.head(&self.ln, x, &self.head);
+        softmax_rows(&mut logits, self.head.output);
+        logits
     }
 
     /// Position 0: p(z | s) [rows, K] of states [rows, O] (empty unless `probs`: a prefix for
@@ -578,7 +749,7 @@ impl FusedDecoder {
     }
 
     fn head(&self, x: &[f32], states: &[f32]) -> DecodedRows {
-        let mut out = self.blocks.head(&self.ln, x, &self.predict, false);
+        let mut out = self.blocks.head(&self.ln, x, &self.predict);
         // The state is a residual on s; the terminal flag a probability.
         let (o, d) = (self.shape.obs_dim, self.shape.token_dim());
         for (r, row) in out.chunks_exact_mut(self.output_dim()).enumerate() {
@@ -608,5 +779,60 @@ impl FusedDecoder {
         let mut x = self.input(states, outcomes, 1);
         self.blocks.second(&mut x, cache, of_row);
         self.head(&x, states)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_and_gelu_match_the_library_functions() {
+        let xs: Vec<f32> = (-4000..=4000).map(|i| i as f32 * 0.02).collect();
+        for &x in &xs {
+            let (got, want) = (exp(x), x.exp());
+            assert!(
+                (got - want).abs() <= 1e-6 * want,
+                "exp({x}) = {got}, expected {want}"
+            );
+        }
+        // libtorch's exact GELU as the reference.
+        let want = Vec::<f32>::try_from(Tensor::from_slice(&xs).gelu("none")).unwrap();
+        for (&x, &w) in xs.iter().zip(&want) {
+            let got = gelu(x);
+            assert!(
+                (got - w).abs() <= 1e-6 * (1.0 + w.abs()),
+                "gelu({x}) = {got}, expected {w}"
+            );
+        }
+        let mut row = vec![1.0f32, 2.0, 3.0, -1000.0];
+        softmax_rows(&mut row, 4);
+        let z: f32 = [1.0f32, 2.0, 3.0].iter().map(|v| v.exp()).sum();
+        assert!(
+            (row[2] - 3f32.exp() / z).abs() < 1e-6 && row[3] < 1e-30,
+            "{row:?}"
+        );
+    }
+
+    #[test]
+    fn bf16_rounds_to_nearest_even_as_libtorch_does() {
+        // Exact ties (1 + 2⁻⁸, 1 + 3·2⁻⁸) round to the even neighbour.
+        let xs = [
+            1.0f32,
+            1.0 + 1.0 / 256.0,
+            1.0 + 3.0 / 256.0,
+            -3.25,
+            65504.0,
+            1e-20,
+            0.0,
+        ];
+        let t = Tensor::from_slice(&xs)
+            .to_kind(Kind::BFloat16)
+            .to_kind(Kind::Float);
+        let want = Vec::<f32>::try_from(t).unwrap();
+        for (&x, &w) in xs.iter().zip(&want) {
+            let got = f32::from_bits((Bf16::store(x).0 as u32) << 16);
+            assert_eq!(got, w, "bf16({x})");
+        }
     }
 }

@@ -166,9 +166,6 @@ fn planner_bench(
                     times.sort_by(|a, b| a.total_cmp(b));
                     let model_s = d.stats.model_time.as_secs_f64();
                     let c = &d.stats.model_calls;
-                    if std::env::var("LMAP_BENCH_DEBUG").is_ok() {
-                        eprintln!("{:?} {:?}", c, d.stats.model_time);
-                    }
                     let calls = c.code_probs.calls
                         + c.outcome_probs.calls
                         + c.decode_one.calls
@@ -276,7 +273,7 @@ struct Lean {
     #[arg(long, default_value_t = 2)]
     prebuild: u32,
     /// Budget-aware step: leaves selected per round of iterations.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = 32)]
     leaf_batch: u32,
 }
 
@@ -408,9 +405,6 @@ fn speedup_bench(
                     warmed = true;
                     times.push(secs);
                     let c = &d.stats.model_calls;
-                    if std::env::var("LMAP_BENCH_DEBUG").is_ok() {
-                        eprintln!("{:?} {:?}", c, d.stats.model_time);
-                    }
                     work.push((
                         eval.model.counters(),
                         c.decode_two.rows + c.decode_one.rows,
