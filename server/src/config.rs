@@ -186,8 +186,24 @@ pub struct ServerConfig {
     pub limits: LimitsConfig,
     /// Executor.
     pub executor: ExecutorConfig,
-    /// Planner defaults of every episode (the paper's unless set).
+    /// Planner defaults of every episode: the paper's settings, expanded budget-aware unless set
+    /// (see [`ServerConfig::default_planner`]).
     pub planner: PlannerConfig,
+}
+
+impl ServerConfig {
+    /// The paper's planner (M=16, N=4, B=4, λ=μ=0.5, D=3, 100 iterations) with budget-aware
+    /// expansion: pre-construct two levels, let 32-leaf rounds of the search expand the rest.
+    /// Measured against full pre-construction on the default model (issue #7, docs/performance.md):
+    /// the same decision quality at a third of the model work. `prebuild_depth = 0` restores
+    /// full pre-construction; `compat = official` always uses it.
+    pub fn default_planner() -> PlannerConfig {
+        PlannerConfig {
+            prebuild_depth: 2,
+            leaf_batch: 32,
+            ..PlannerConfig::default()
+        }
+    }
 }
 
 impl Default for ServerConfig {
@@ -206,7 +222,7 @@ impl Default for ServerConfig {
             drain_timeout_s: 10,
             limits: LimitsConfig::default(),
             executor: ExecutorConfig::default(),
-            planner: PlannerConfig::default(),
+            planner: Self::default_planner(),
         }
     }
 }

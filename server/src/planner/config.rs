@@ -240,16 +240,17 @@ impl PlannerConfig {
         Ok(())
     }
 
-    /// Codes kept at the root after pre-construction: max(1, ⌊λ·M⌋).
-    /// Levels pre-construction builds: `prebuild_depth`, or all D when it is 0 or larger.
+    /// Levels pre-construction builds: `prebuild_depth`, or all D when it is 0 or larger, and
+    /// always all D under `compat = official` (the official planner has no online expansion).
     pub fn prebuild_levels(&self) -> u32 {
-        if self.prebuild_depth == 0 {
+        if self.prebuild_depth == 0 || self.compat == Compat::Official {
             self.depth
         } else {
             self.prebuild_depth.min(self.depth)
         }
     }
 
+    /// Codes kept at the root after pre-construction: max(1, ⌊λ·M⌋).
     pub fn root_keep(&self) -> u32 {
         keep_count(self.root_candidates, self.root_keep_ratio)
     }
