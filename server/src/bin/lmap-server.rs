@@ -57,6 +57,7 @@ async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
         act_dim = backend.spec.act_dim,
         macro_len = backend.spec.macro_len,
         codebook_size = backend.spec.codebook_size,
+        precision = %backend.identity.precision,
         "checkpoint loaded"
     );
     if cfg.metrics {
