@@ -74,6 +74,8 @@ const TRANS: i32 = 112;
 /// An element of a matrix product's input: f32, or bf16 as its 16 bits.
 trait Elem: Copy + Default {
     fn store(f: f32) -> Self;
+    /// A layer's weights at this precision.
+    fn weights(d: &Dense) -> &[Self];
     /// c [m, n] (+)= a [m, k] · wᵀ, w [n, k] row-major.
     ///
     /// # Safety
@@ -93,6 +95,9 @@ impl Elem for f32 {
     #[inline(always)]
     fn store(f: f32) -> Self {
         f
+    }
+    fn weights(d: &Dense) -> &[f32] {
+        &d.w32
     }
     unsafe fn gemm(
         a: &[f32],
@@ -134,7 +139,10 @@ impl Elem for Bf16 {
     #[inline(always)]
     fn store(f: f32) -> Self {
         let b = f.to_bits();
-        Bf16(((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16)
+        Bf16((b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16)
+    }
+    fn weights(d: &Dense) -> &[Bf16] {
+        &d.w16
     }
     unsafe fn gemm(
         a: &[Bf16],
@@ -188,21 +196,6 @@ struct Dense {
     output: usize,
 }
 
-/// The weights at precision S.
-trait Weights<S> {
-    fn weights(&self) -> &[S];
-}
-impl Weights<f32> for Dense {
-    fn weights(&self) -> &[f32] {
-        &self.w32
-    }
-}
-impl Weights<Bf16> for Dense {
-    fn weights(&self) -> &[Bf16] {
-        &self.w16
-    }
-}
-
 impl Dense {
     fn new(l: &nn::Linear, kind: Kind) -> Self {
         Self::from_parts(&l.ws, l.bs.as_ref(), kind)
@@ -227,11 +220,8 @@ impl Dense {
     }
 
     /// c [rows, out] (+)= x·Wᵀ, without the bias.
-    fn gemm<S: Elem>(&self, x: &Input<S>, c: &mut [f32], accumulate: bool)
-    where
-        Self: Weights<S>,
-    {
-        let w = self.weights();
+    fn gemm<S: Elem>(&self, x: &Input<S>, c: &mut [f32], accumulate: bool) {
+        let w = S::weights(self);
         assert!(
             x.data.len() == x.rows * self.input
                 && c.len() == x.rows * self.output
@@ -242,10 +232,7 @@ impl Dense {
     }
 
     /// x·Wᵀ + b [rows, out].
-    fn apply<S: Elem>(&self, x: &Input<S>) -> Vec<f32>
-    where
-        Self: Weights<S>,
-    {
+    fn apply<S: Elem>(&self, x: &Input<S>) -> Vec<f32> {
         let mut c = Vec::with_capacity(x.rows * self.output);
         for _ in 0..x.rows {
             c.extend_from_slice(&self.b);
@@ -436,14 +423,9 @@ fn softmax_rows(x: &mut [f32], k: usize) {
 /// their biases.
 pub struct Cache {
     layers: Vec<Vec<f32>>,
-    rows: usize,
 }
 
 impl Cache {
-    pub fn rows(&self) -> usize {
-        self.rows
-    }
-
     /// Rows of several caches, in order.
     pub fn concat(parts: Vec<Cache>) -> Option<Cache> {
         let mut it = parts.into_iter();
@@ -452,7 +434,6 @@ impl Cache {
             for (a, b) in acc.layers.iter_mut().zip(p.layers) {
                 a.extend(b);
             }
-            acc.rows += p.rows;
         }
         Some(acc)
     }
@@ -486,10 +467,7 @@ impl FusedBlock {
     /// Position 0 (`past` none: it attends to itself only, so its attention output is its own
     /// value) or position 1 (row r's position 0 is row `past.1[r]` of `past.0`): x [rows, E] in
     /// place. Returns this layer's qkv rows, position 0's cache.
-    fn step<S: Elem>(&self, x: &mut [f32], past: Option<(&[f32], &[usize])>) -> Vec<f32>
-    where
-        Dense: Weights<S>,
-    {
+    fn step<S: Elem>(&self, x: &mut [f32], past: Option<(&[f32], &[usize])>) -> Vec<f32> {
         let e = self.width;
         let rows = x.len() / e;
         let (hs, dh) = (self.heads, e / self.heads);
@@ -558,7 +536,6 @@ impl FusedStack {
 
     /// Position 0 of every row of x [rows, E] (in place); returns its cache.
     fn first(&self, x: &mut [f32]) -> Cache {
-        let rows = x.len() / self.blocks.first().map_or(1, |b| b.width);
         let layers = self
             .blocks
             .iter()
@@ -567,7 +544,7 @@ impl FusedStack {
                 false => b.step::<f32>(x, None),
             })
             .collect();
-        Cache { layers, rows }
+        Cache { layers }
     }
 
     /// Position 1 of every row (in place); row r extends row `of_row[r]` of `cache`.
