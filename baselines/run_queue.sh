@@ -5,6 +5,8 @@
 set -euo pipefail
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 ds=$1; shift
+# Evaluate in the environment the dataset was collected in (its metadata/env_id).
+env=$(.venv/bin/python -m lmap_client.collect summary "data/$ds.hdf5" | .venv/bin/python -c "import json,sys; print(json.load(sys.stdin)['env_id'])")
 for item in $1; do
   IFS=: read -r algo seed steps <<<"$item"
   name=$algo-s$seed
@@ -19,7 +21,7 @@ for item in $1; do
   cp "$run/policy.npz" "$pol/$name.npz"
   cp "$run/train.json" "$pol/$name.train.json"
   echo "$(date -u +%T) eval $ds $name"
-  .venv/bin/python -m lmap_client.evaluate --env lmap/HopperModNoise-v0 --episodes 20 --workers 1 --seed 1000 \
+  .venv/bin/python -m lmap_client.evaluate --env "$env" --episodes 20 --workers 1 --seed 1000 \
     --policy "actor:$pol/$name.npz" --deterministic --no-progress --out "runs/baselines/eval/$ds/$name" \
     > "runs/baselines/eval/$ds-$name.txt" 2>&1 || true
   mkdir -p runs/baselines/eval/$ds; mv "runs/baselines/eval/$ds-$name.txt" "runs/baselines/eval/$ds/$name.txt"

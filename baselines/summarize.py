@@ -29,6 +29,12 @@ def mean_se(v: list[float]) -> tuple[float, float]:
     return m, math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) / math.sqrt(len(v))
 
 
+def cvar(v: list[float], alpha: float = 0.1) -> float:
+    """Mean of the worst ceil(alpha n) values, as lmap_client.scores.cvar."""
+    k = max(1, math.ceil(alpha * len(v) - 1e-9))
+    return sum(sorted(v)[:k]) / k
+
+
 def table(ds: str) -> str:
     ev = ROOT / "runs/baselines/eval" / ds
     pol = ROOT / "baselines/policies" / ds
@@ -48,24 +54,30 @@ def table(ds: str) -> str:
         with open(d / "episodes.csv") as f:
             rows = [r for r in csv.DictReader(f) if not r["error"]]
         for r in rows:
-            pooled[algo]["score"].append(float(r["normalized_score"]))
+            if r.get("normalized_score"):  # HIV and currency have no frozen reference pair: raw returns only
+                pooled[algo]["score"].append(float(r["normalized_score"]))
             pooled[algo]["return"].append(float(r["return"]))
             pooled[algo]["length"].append(float(r["length"]))
         steps_of[algo].add(tr["steps"])
-        ns, rt, ln, lat = s["normalized_score"], s["return"], s["length"], s["latency_ms"]
-        lines.append(f"| {algo.upper()} | {seed} | {ns['mean']:.2f} ± {ns['stderr']:.2f} | {rt['mean']:.1f} ± {rt['stderr']:.1f} "
+        rt, ln, lat = s["return"], s["length"], s["latency_ms"]
+        ns = s.get("normalized_score")
+        score = f"{ns['mean']:.2f} ± {ns['stderr']:.2f}" if ns else "—"
+        lines.append(f"| {algo.upper()} | {seed} | {score} | {rt['mean']:.1f} ± {rt['stderr']:.1f} "
                      f"| {ln['mean']:.1f} ± {ln['stderr']:.1f} | {lat['p50']:.3f} / {lat['p99']:.3f} | {tr['steps']} "
                      f"| {tr['batch_size']} | {tr['train_wall_s']:.0f} | {tr['steps_per_s']:.1f} |")
-    lines += ["", "| method | seeds x episodes | normalized score (pooled) | return (pooled) | length (pooled) | steps |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "| method | seeds x episodes | normalized score (pooled) | return (pooled) | CVaR0.1 return (pooled) "
+              "| length (pooled) | steps |",
+              "|---|---|---|---|---|---|---|"]
     for algo in sorted(pooled, key=lambda a: ORDER.get(a, 9)):
         p = pooled[algo]
         n_seeds = sum(1 for d in runs if d.name.startswith(algo + "-s"))
-        ms, ss = mean_se(p["score"])
+        n = len(p["return"])
+        score = "{:.2f} ± {:.2f}".format(*mean_se(p["score"])) if p["score"] else "—"
         mr, sr = mean_se(p["return"])
         ml, sl = mean_se(p["length"])
-        lines.append(f"| {algo.upper()} | {n_seeds} x {len(p['score']) // max(n_seeds, 1)} = {len(p['score'])} "
-                     f"| {ms:.2f} ± {ss:.2f} | {mr:.1f} ± {sr:.1f} | {ml:.1f} ± {sl:.1f} | {','.join(map(str, sorted(steps_of[algo])))} |")
+        lines.append(f"| {algo.upper()} | {n_seeds} x {n // max(n_seeds, 1)} = {n} "
+                     f"| {score} | {mr:.1f} ± {sr:.1f} | {cvar(p['return']):.1f} | {ml:.1f} ± {sl:.1f} "
+                     f"| {','.join(map(str, sorted(steps_of[algo])))} |")
     return "\n".join(lines) + "\n"
 
 

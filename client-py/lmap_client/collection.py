@@ -6,7 +6,8 @@ S + k + 10^6, see envs/mujoco_noise.py), and actions are sampled from
 seed. A file records them in ``metadata/seed``, ``metadata/env_seed_rule``, ``metadata/action_seed_rule``.
 
 Recipes (shared/docs/ENVIRONMENTS.md): medium = rollouts of the first checkpoint whose *sampled-action*
-mean return lies in [0.3, 0.45] x the D4RL expert reference; medium-replay = the run's replay buffer up
+mean return lies in [0.3, 0.45] x the D4RL expert reference (where the domain has none, the same fraction
+of the way from the uniform-random return to the run's best checkpoint); medium-replay = the run's replay buffer up
 to that checkpoint; medium-expert = medium ++ rollouts of the best checkpoint (the "expert").
 """
 
@@ -164,28 +165,60 @@ def run_config(run_dir: Path) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
+RANDOM_REFERENCE_EPISODES = 100
+
+
+def random_return(env_id: str, episodes: int = RANDOM_REFERENCE_EPISODES, seed: int = 0) -> float:
+    """Mean return of uniform-random actions over ``episodes`` complete episodes (the run's score floor)."""
+    env = gym.make(env_id)
+    rng = action_rng(seed)
+    total = 0.0
+    for k in range(episodes):
+        env.reset(seed=seed + k)
+        done = False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+            total += float(reward)
+            done = terminated or truncated
+    env.close()
+    return total / episodes
+
+
 def pick_medium(run_dir: str | Path, lo: float = MEDIUM_RANGE[0], hi: float = MEDIUM_RANGE[1]) -> dict[str, Any]:
-    """The first checkpoint whose stochastic mean return lies in [lo, hi] x the D4RL expert reference (or
-    None), and the best checkpoint by stochastic mean return ("expert"); only checkpoints with an actor file."""
+    """The first checkpoint whose stochastic mean return lies in the medium range (or None), and the best
+    checkpoint by stochastic mean return ("expert"); only checkpoints with an actor file.
+
+    Locomotion: [lo, hi] x the D4RL expert reference. Domains without frozen references (HIV, currency):
+    R_random + [lo, hi] x (R_best - R_random), with R_random the uniform-random mean over 100 episodes and
+    R_best the run's best checkpoint, so "medium" is the same fraction of what this run learned.
+    """
     run_dir = Path(run_dir)
     env_id = run_config(run_dir)["env_id"]
-    _, r_expert = scores.reference_scores(env_id)
     rows = []
     with open(run_dir / "progress.jsonl") as f:
         for line in f:
             if line.strip():
                 rows.append(json.loads(line))
-    checkpoints = []
-    for row in rows:
-        actor = run_dir / "actors" / f"step_{int(row['step']):08d}.npz"
-        if actor.exists():
-            checkpoints.append(Checkpoint(int(row["step"]), float(row["sto_mean"]), float(row["det_mean"]), str(actor),
-                                          scores.normalized_score(env_id, float(row["sto_mean"]))))
-    if not checkpoints:
+    found = [(int(r["step"]), float(r["sto_mean"]), float(r["det_mean"]), run_dir / "actors" / f"step_{int(r['step']):08d}.npz")
+             for r in rows]
+    found = [f for f in found if f[3].exists()]
+    if not found:
         raise ValueError(f"{run_dir}: no checkpoint with an actor file in progress.jsonl")
-    medium = next((c for c in checkpoints if lo * r_expert <= c.sto_mean <= hi * r_expert), None)
+    best = max(f[1] for f in found)
+    try:
+        ref = scores.reference_scores(env_id)
+        window = (lo * ref[1], hi * ref[1])
+        reference = {"expert_reference": ref[1]}
+    except ValueError:
+        floor = random_return(env_id)
+        ref = (floor, best)
+        window = (floor + lo * (best - floor), floor + hi * (best - floor))
+        reference = {"random_return": floor, "best_return": best}
+    checkpoints = [Checkpoint(step, sto, det, str(actor), scores.normalized_score(env_id, sto, ref))
+                   for step, sto, det, actor in found]
+    medium = next((c for c in checkpoints if window[0] <= c.sto_mean <= window[1]), None)
     expert = max(checkpoints, key=lambda c: c.sto_mean)
-    return {"env_id": env_id, "range": [lo * r_expert, hi * r_expert], "expert_reference": r_expert,
+    return {"env_id": env_id, "range": list(window), **reference,
             "medium": asdict(medium) if medium else None, "expert": asdict(expert),
             "checkpoints": len(checkpoints), "last_step": checkpoints[-1].step}
 

@@ -41,6 +41,27 @@ def test_pick_medium_none_in_range(tmp_path):
         build(run, "medium", 100)
 
 
+def test_pick_medium_without_a_frozen_reference_uses_random_and_best(tmp_path, monkeypatch):
+    # HIV has no D4RL pair: medium is 0.3-0.45 of the way from the uniform-random return to the run's best.
+    from lmap_client import collection
+
+    monkeypatch.setattr(collection, "random_return", lambda env_id: -50.0)
+    rows = [(5_000, -49.0, True), (10_000, -30.0, True), (15_000, -15.0, True), (20_000, 50.0, True)]
+    run = make_run(tmp_path / "hiv", "lmap/HIVTreatment-v0", rows, obs_dim=6, act_dim=2)
+    pick = pick_medium(run)
+    assert pick["range"] == pytest.approx([-20.0, -5.0])
+    assert pick["random_return"] == -50.0 and pick["best_return"] == 50.0
+    assert pick["medium"]["step"] == 15_000 and pick["medium"]["normalized"] == pytest.approx(35.0)
+    assert pick["expert"]["step"] == 20_000
+
+
+def test_random_return_is_the_uniform_policy_mean():
+    from lmap_client.collection import random_return
+
+    r = random_return("lmap/CurrencyExchange-v0", episodes=200)
+    assert 95 < r < 118  # about 106 at H = 20 (environments reference, 5000 episodes)
+
+
 def test_build_medium_and_medium_expert(run, tmp_path):
     from lmap_client.policy import ActorPolicy
 

@@ -1,0 +1,73 @@
+"""The lmap rows of docs/results.md for one checkpoint: the server's defaults, ``compat = official`` and
+the no-search ablation, each over the same episodes (env seeds SEED..SEED+n-1), served by the real
+server binary in bf16.
+
+    python scripts/eval_lmap.py --checkpoint runs/ckpt-currency --out runs/eval/currency-s0
+
+Writes OUT/<row>/{results.json,episodes.csv}, OUT/<row>.txt (the printed summary) and OUT/server.log.
+The environment is the checkpoint's (``env.env_id`` in its manifest) unless --env is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from demo import ROOT, free_port, wait_ready
+
+ROWS = {"defaults": {}, "official": {"compat": "official"}, "nosearch": {"no_search": True}}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", required=True, type=Path)
+    parser.add_argument("--out", required=True, type=Path)
+    parser.add_argument("--env", default=None, help="default: the checkpoint's env_id")
+    parser.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated subset of {','.join(ROWS)}")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--budget-ms", type=int, default=100)
+    parser.add_argument("--precision", default="bf16")
+    parser.add_argument("--server-bin", default=str(ROOT / "target/release/lmap-server"))
+    args = parser.parse_args()
+    rows = args.rows.split(",")
+    unknown = [r for r in rows if r not in ROWS]
+    if unknown:
+        parser.error(f"--rows: unknown {unknown}, expected a subset of {list(ROWS)}")
+
+    from lmap_client.client import PlannerClient
+    from lmap_client.farm import FarmConfig, evaluate, format_summary, write_outputs
+
+    env_id = args.env or json.loads((args.checkpoint / "manifest.json").read_text())["env"]["env_id"]
+    args.out.mkdir(parents=True, exist_ok=True)
+    log = args.out / "server.log"
+    address = f"127.0.0.1:{free_port()}"
+    cmd = [args.server_bin, "--checkpoint", str(args.checkpoint), "--listen", address, "--no-metrics",
+           "--precision", args.precision]
+    with open(log, "w") as out:
+        server = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, "RUST_BACKTRACE": "0"})
+    try:
+        wait_ready(PlannerClient(address), server, log, timeout_s=120)
+        for row in rows:
+            cfg = FarmConfig(env_id=env_id, policy="lmap", episodes=args.episodes, workers=args.workers,
+                             seed=args.seed, servers=[address], budget_ms=args.budget_ms, overrides=ROWS[row])
+            result = evaluate(cfg)
+            text = format_summary(result.summary)
+            print(f"== {args.checkpoint} {row}\n{text}", flush=True)
+            (args.out / f"{row}.txt").write_text(text + "\n")
+            write_outputs(result, args.out / row)
+    finally:
+        server.send_signal(signal.SIGTERM)
+        code = server.wait(timeout=60)
+    if code != 0:
+        sys.exit(f"eval_lmap: the server exited with {code}; see {log}")
+
+
+if __name__ == "__main__":
+    main()
