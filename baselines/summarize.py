@@ -54,8 +54,9 @@ def table(ds: str) -> str:
         with open(d / "episodes.csv") as f:
             rows = [r for r in csv.DictReader(f) if not r["error"]]
         for r in rows:
-            if r.get("normalized_score"):  # HIV and currency have no frozen reference pair: raw returns only
-                pooled[algo]["score"].append(float(r["normalized_score"]))
+            score = float(r.get("normalized_score") or "nan")
+            if math.isfinite(score):  # HIV and currency have no frozen reference pair: raw returns only
+                pooled[algo]["score"].append(score)
             pooled[algo]["return"].append(float(r["return"]))
             pooled[algo]["length"].append(float(r["length"]))
         steps_of[algo].add(tr["steps"])
