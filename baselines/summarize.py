@@ -18,21 +18,11 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
+from lmap_client.scores import cvar
+from lmap_client.scores import mean_stderr as mean_se
+
 ROOT = Path(__file__).resolve().parents[1]
 ORDER = {"bc": 0, "iql": 1, "cql": 2}
-
-
-def mean_se(v: list[float]) -> tuple[float, float]:
-    m = sum(v) / len(v)
-    if len(v) < 2:
-        return m, 0.0
-    return m, math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) / math.sqrt(len(v))
-
-
-def cvar(v: list[float], alpha: float = 0.1) -> float:
-    """Mean of the worst ceil(alpha n) values, as lmap_client.scores.cvar."""
-    k = max(1, math.ceil(alpha * len(v) - 1e-9))
-    return sum(sorted(v)[:k]) / k
 
 
 def table(ds: str) -> str:

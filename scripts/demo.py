@@ -40,6 +40,16 @@ def wait_ready(client, server: subprocess.Popen, log: Path, timeout_s: float) ->
     sys.exit(f"demo: the server was not ready after {timeout_s:.0f} s; its log:\n{log.read_text()}")
 
 
+def stop(server: subprocess.Popen, timeout_s: float = 30) -> int:
+    """SIGTERM (the server drains and exits 0), then SIGKILL if it has not exited in time; its exit code."""
+    server.send_signal(signal.SIGTERM)
+    try:
+        return server.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        server.kill()
+        return server.wait()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", default=str(ROOT / "models/zoo/hopper-mod"), help="checkpoint directory")
@@ -85,12 +95,7 @@ def main() -> None:
         acts = [line for line in page.splitlines() if line.startswith("lmap_act_duration_seconds_count")]
         print(f"\ndemo: metrics page {metrics_url} ({len(page.splitlines())} lines; {acts[0] if acts else 'no Act yet'})")
     finally:
-        server.send_signal(signal.SIGTERM)
-        try:
-            code = server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            code = server.wait()
+        code = stop(server)
         print(f"demo: server stopped (exit code {code}); log at {log}")
     if code != 0:
         sys.exit(code)

@@ -13,12 +13,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
-from demo import ROOT, free_port, wait_ready
+from demo import ROOT, free_port, stop, wait_ready
 
 ROWS = {"defaults": {}, "official": {"compat": "official"}, "nosearch": {"no_search": True}}
 
@@ -63,8 +62,7 @@ def main() -> None:
             (args.out / f"{row}.txt").write_text(text + "\n")
             write_outputs(result, args.out / row)
     finally:
-        server.send_signal(signal.SIGTERM)
-        code = server.wait(timeout=60)
+        code = stop(server)
     if code != 0:
         sys.exit(f"eval_lmap: the server exited with {code}; see {log}")
 
