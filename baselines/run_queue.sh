@@ -21,10 +21,11 @@ for item in $1; do
   cp "$run/policy.npz" "$pol/$name.npz"
   cp "$run/train.json" "$pol/$name.train.json"
   echo "$(date -u +%T) eval $ds $name"
+  mkdir -p "runs/baselines/eval/$ds"
   .venv/bin/python -m lmap_client.evaluate --env "$env" --episodes 20 --workers 1 --seed 1000 \
     --policy "actor:$pol/$name.npz" --deterministic --no-progress --out "runs/baselines/eval/$ds/$name" \
     > "runs/baselines/eval/$ds-$name.txt" 2>&1 || true
-  mkdir -p runs/baselines/eval/$ds; mv "runs/baselines/eval/$ds-$name.txt" "runs/baselines/eval/$ds/$name.txt"
+  mv "runs/baselines/eval/$ds-$name.txt" "runs/baselines/eval/$ds/$name.txt"
   cat "runs/baselines/eval/$ds/$name.txt"
 done
 echo "$(date -u +%T) queue done"
