@@ -223,11 +223,25 @@ def pick_medium(run_dir: str | Path, lo: float = MEDIUM_RANGE[0], hi: float = ME
             "checkpoints": len(checkpoints), "last_step": checkpoints[-1].step}
 
 
+def resume_cuts(obs: np.ndarray, next_obs: np.ndarray, dones: np.ndarray) -> np.ndarray:
+    """Rows that end an episode cut short by a resumed run (not done, yet the next row starts elsewhere).
+
+    A resumed SB3 run resets its environment, so the episode in flight at the checkpoint stops without a
+    done flag; marking its last row a timeout (a truncation) keeps the dataset's episode layout true.
+    The last row is never a cut: what follows it is not known.
+    """
+    cuts = np.zeros(len(obs), dtype=bool)
+    if len(obs) > 1:
+        cuts[:-1] = ~dones[:-1] & np.any(next_obs[:-1] != obs[1:], axis=tuple(range(1, obs.ndim)))
+    return cuts
+
+
 def replay(run_dir: str | Path, until_step: int, progress: bool = False) -> Dataset:
     """The run's SB3 replay buffer, rows [0, until_step) in chronological order (needs stable-baselines3).
 
-    terminals = done & !timeout, timeouts = SB3's TimeLimit.truncated flag; SB3 stores the real final
-    observation as next_observation at a truncation, so the layout's continuity holds. The run directory
+    terminals = done & !timeout, timeouts = SB3's TimeLimit.truncated flag or a resume's cut
+    (``resume_cuts``); SB3 stores the real final observation as next_observation at a truncation, so the
+    layout's continuity holds. The run directory
     is only read (the buffer is copied to a temporary file first, as a training run may rewrite it).
     """
     from stable_baselines3.common.save_util import load_from_pkl
@@ -245,17 +259,21 @@ def replay(run_dir: str | Path, until_step: int, progress: bool = False) -> Data
     if buf.n_envs != 1:
         raise ValueError(f"{src}: {buf.n_envs} environments; only single-env runs are supported")
     if until_step > stored:
-        raise ValueError(f"until_step {until_step} > {stored} transitions stored in {src}")
+        # SB3 adds a step's transition after its callbacks, so the buffer saved at checkpoint N holds N - 1.
+        raise ValueError(f"until_step {until_step} > {stored} transitions stored in {src} (a buffer saved at "
+                         f"checkpoint N holds N - 1: run the training past step {until_step})")
     n = int(until_step)
+    obs, next_obs = buf.observations[:n, 0], buf.next_observations[:n, 0]
     dones = buf.dones[:n, 0].astype(bool)
     truncated = buf.timeouts[:n, 0].astype(bool) & dones
-    a = {"observations": buf.observations[:n, 0], "next_observations": buf.next_observations[:n, 0],
-         "actions": buf.actions[:n, 0], "rewards": buf.rewards[:n, 0], "terminals": dones & ~truncated,
-         "timeouts": truncated}
+    cuts = resume_cuts(obs, next_obs, dones)
+    a = {"observations": obs, "next_observations": next_obs, "actions": buf.actions[:n, 0],
+         "rewards": buf.rewards[:n, 0], "terminals": dones & ~truncated, "timeouts": truncated | cuts}
     meta: dict[str, Any] = {**_env_metadata(config["env_id"]), "source": "replay", "algorithm": "SAC",
                             "seed": int(config.get("seed", -1)), "sac_seed": int(config.get("seed", -1)),
                             "sac_steps": n, "learning_starts": int(config.get("learning_starts", -1)),
-                            "run_dir": str(run_dir), "env_seed_rule": "SB3 SAC: env.reset(seed=seed) once, then unseeded"}
+                            "run_dir": str(run_dir), "env_seed_rule": "SB3 SAC: env.reset(seed=seed) once, then unseeded",
+                            "resume_cuts": int(cuts.sum())}
     ds = finalize(a, meta)
     _behaviour_scores(ds)
     return ds

@@ -7,7 +7,7 @@ import pytest
 from conftest import make_run
 
 from lmap_client import collect
-from lmap_client.collection import build, pick_medium, replay, rollout
+from lmap_client.collection import build, pick_medium, replay, resume_cuts, rollout
 from lmap_client.datasets import check_file, validate_dataset
 
 ENV = "lmap/HopperModNoise-v0"
@@ -135,3 +135,32 @@ def test_replay_buffer_medium_replay(tmp_path):
     assert len(check_file(out)) == 600
     with pytest.raises(ValueError, match="until_step"):
         replay(run, 10_000)
+
+
+def test_resume_cuts_marks_episodes_a_resume_broke():
+    obs = np.arange(6, dtype=np.float32)[:, None]
+    next_obs = obs + 1
+    next_obs[2] = 99.0  # row 3 starts a fresh episode after a resume, row 2 was not done
+    next_obs[4] = 50.0  # row 4 is done: a reset follows, not a cut
+    dones = np.array([False, False, False, False, True, False])
+    np.testing.assert_array_equal(np.flatnonzero(resume_cuts(obs, next_obs, dones)), [2])
+    assert not resume_cuts(obs[:1], next_obs[:1], dones[:1]).any()
+
+
+def test_replay_of_a_resumed_run_keeps_episodes_whole(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("stable_baselines3")
+    from lmap_client.sac import train_sac
+
+    run = tmp_path / "run"
+    args = {"env_id": "lmap/HopperNoNoise-v0", "run_dir": run, "seed": 0, "checkpoint_every": 300,
+            "eval_episodes": 1, "learning_starts": 10_000}
+    train_sac(total_steps=300, **args)
+    train_sac(total_steps=600, **args)  # resumes from the step-300 checkpoint, whose in-flight episode is lost
+    ds = replay(run, 598)  # each saved buffer lacks its checkpoint step's transition: 299 + 299 rows
+    assert validate_dataset(ds)[0] == []
+    a = ds.arrays
+    assert a["terminals"][298] or a["timeouts"][298]  # the row before the resume ends an episode
+    assert ds.metadata["resume_cuts"] <= 1
+    with pytest.raises(ValueError, match="past step 599"):
+        replay(run, 599)
