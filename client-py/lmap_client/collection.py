@@ -241,8 +241,8 @@ def replay(run_dir: str | Path, until_step: int, progress: bool = False) -> Data
 
     terminals = done & !timeout, timeouts = SB3's TimeLimit.truncated flag or a resume's cut
     (``resume_cuts``); SB3 stores the real final observation as next_observation at a truncation, so the
-    layout's continuity holds. The run directory
-    is only read (the buffer is copied to a temporary file first, as a training run may rewrite it).
+    layout's continuity holds. The run directory is only read (the buffer is copied to a temporary file
+    first, as a training run may rewrite it).
     """
     from stable_baselines3.common.save_util import load_from_pkl
 
