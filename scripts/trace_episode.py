@@ -23,7 +23,7 @@ def main() -> None:
                         help="planner setting override, repeatable")
     args = parser.parse_args()
 
-    import lmap_client  # noqa: F401  (registers the lmap environments)
+    import lmap_client.envs  # noqa: F401  (registers the lmap/ environments)
     from lmap_client.client import PlannerClient, parse_override
 
     env = gym.make(args.env)

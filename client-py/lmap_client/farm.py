@@ -211,7 +211,7 @@ class EpisodeWorker:
     """Holds one environment and one policy (and its planner connections); ``run(k)`` plays episode k."""
 
     def __init__(self, cfg: FarmConfig):
-        import lmap_client  # noqa: F401  (registers the lmap/ environments in this process)
+        import lmap_client.envs  # noqa: F401  (registers the lmap/ environments in this process)
 
         self.cfg = cfg
         self.env = gym.make(cfg.env_id, **cfg.env_kwargs)

@@ -17,6 +17,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from . import envs  # noqa: F401  (registers the lmap/ environments)
 from .policy import ActorPolicy
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import lmap_client  # noqa: F401  (registers the lmap/ environments)
+import lmap_client.envs  # noqa: F401  (registers the lmap/ environments)
 from lmap_client.policy import ActorPolicy
 
 

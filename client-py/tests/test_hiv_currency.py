@@ -6,7 +6,7 @@ import pytest
 from gymnasium.utils import seeding
 from scipy.integrate import odeint, solve_ivp
 
-import lmap_client  # noqa: F401
+import lmap_client.envs  # noqa: F401  (registers the lmap/ environments)
 
 S0 = np.array([163573.0, 5.0, 11945.0, 46.0, 63919.0, 24.0])
 

@@ -4,7 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import lmap_client  # noqa: F401
+import lmap_client.envs  # noqa: F401  (registers the lmap/ environments)
 from lmap_client.envs import NOISE_BOUNDS, locomotion_id
 from lmap_client.envs.mujoco_noise import FORCE_SEED_OFFSET
 

@@ -1,4 +1,4 @@
-"""Stub generation from proto/: fresh after install, regenerated when the .proto changes, relative imports."""
+"""The committed gRPC stubs (lmap_client/proto/) match proto/, and importing the package generates nothing."""
 
 from __future__ import annotations
 
@@ -7,56 +7,63 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 from lmap_client import _protogen
 
 REPO_PROTO = Path(__file__).resolve().parents[2] / "proto"
 
 
-def test_installed_stubs_match_the_repo_proto():
-    assert _protogen.source_root() == REPO_PROTO
-    assert _protogen.is_fresh()
-    assert (_protogen.OUT_DIR / "STAMP").read_text().strip() == _protogen.digest(REPO_PROTO)
+def test_committed_stubs_match_the_repo_proto():
+    assert _protogen.REPO_PROTO == REPO_PROTO
+    stale = _protogen.differences(REPO_PROTO)
+    assert not stale, (f"lmap_client/proto/{', '.join(stale)} differ from what proto/lmap/v1/planner.proto "
+                       "generates: run `python -m lmap_client._protogen` and commit the result")
     from lmap_client.stubs import pb, pb_grpc
 
     assert pb.DESCRIPTOR.package == "lmap.v1" and hasattr(pb_grpc, "PlannerServicer")
     names = {m.name for m in pb.DESCRIPTOR.services_by_name["Planner"].methods}
     assert names == {"GetModelInfo", "StartEpisode", "Act", "EndEpisode", "ActStream"}
+    text = (_protogen.OUT_DIR / "planner_pb2_grpc.py").read_text()
+    assert "from . import planner_pb2" in text and "from lmap.v1" not in text  # relative imports
 
 
-def test_regenerates_when_the_proto_changes(tmp_path, monkeypatch):
+def test_a_proto_edit_makes_the_check_fail_until_regenerated(tmp_path):
     root = tmp_path / "proto"
     shutil.copytree(REPO_PROTO, root)
     out = tmp_path / "gen_stubs"
-    monkeypatch.setenv("LMAP_PROTO_ROOT", str(root))
-    assert _protogen.source_root() == root
-    assert _protogen.ensure(out) is True
-    assert _protogen.ensure(out) is False  # fresh: nothing to do
-    text = (out / "planner_pb2_grpc.py").read_text()
-    assert "from . import planner_pb2" in text and "from lmap.v1" not in text
-    assert (out / "src" / "lmap" / "v1" / "planner.proto").read_bytes() == (root / "lmap/v1/planner.proto").read_bytes()
-    stamp = (out / "STAMP").read_text()
+    shutil.copytree(_protogen.OUT_DIR, out, ignore=shutil.ignore_patterns("__pycache__"))
+    assert _protogen.differences(root, out) == []
 
     proto = root / "lmap" / "v1" / "planner.proto"
     proto.write_text(proto.read_text().replace("message EndEpisodeRequest {\n",
                                                "message EndEpisodeRequest {\n  string test_only_note = 99;\n"))
-    assert not _protogen.is_fresh(root, out)
-    assert _protogen.ensure(out) is True
-    assert (out / "STAMP").read_text() != stamp
+    assert set(_protogen.differences(root, out)) == {"planner_pb2.py", "planner_pb2.pyi"}
+    assert _protogen.main(["--check", "--proto-root", str(root), "--out", str(out)]) == 1
+    assert _protogen.main(["--proto-root", str(root), "--out", str(out)]) == 0
+    assert _protogen.differences(root, out) == []
     # the regenerated package imports and has the new field (in a subprocess: one descriptor pool per process)
     code = ("import gen_stubs.planner_pb2 as pb, gen_stubs.planner_pb2_grpc as g; "
             "assert 'test_only_note' in pb.EndEpisodeRequest.DESCRIPTOR.fields_by_name; assert g.PlannerStub")
     subprocess.run([sys.executable, "-c", code], cwd=tmp_path, check=True)
 
 
-def test_no_proto_and_no_stubs_is_a_clear_error(tmp_path, monkeypatch):
-    monkeypatch.setenv("LMAP_PROTO_ROOT", str(tmp_path / "missing"))
-    monkeypatch.setattr(_protogen, "PACKAGE_DIR", tmp_path / "pkg")  # no repo proto/ beside it either
-    assert _protogen.source_root() is None
-    with pytest.raises(ImportError, match="LMAP_PROTO_ROOT"):
-        _protogen.ensure(tmp_path / "out")
-    # an installed wheel: stubs present, no proto tree -> used as they are
-    out = tmp_path / "wheel_stubs"
-    shutil.copytree(_protogen.OUT_DIR, out, ignore=shutil.ignore_patterns(".lock", "__pycache__"))
-    assert _protogen.ensure(out) is False
+def test_importing_the_package_loads_no_environments_and_generates_nothing():
+    # A fresh interpreter: what `import lmap_client` (and the client) pull in. No code generator: neither
+    # lmap_client._protogen nor protoc (grpc itself looks for the grpc_tools package, and imports no more of it).
+    code = """
+import sys
+def loaded(*prefixes):
+    return sorted(m for m in sys.modules if m.startswith(prefixes))
+import lmap_client
+assert not loaded('gymnasium', 'mujoco', 'grpc', 'lmap_client.'), loaded('gymnasium', 'mujoco', 'grpc', 'lmap_')
+import lmap_client.client
+assert 'lmap_client.proto.planner_pb2' in sys.modules
+unwanted = ('gymnasium', 'mujoco', 'lmap_client.envs', 'lmap_client._protogen', 'grpc_tools.')
+assert not loaded(*unwanted), loaded(*unwanted)
+import gymnasium
+assert 'lmap/CurrencyExchange-v0' not in gymnasium.registry
+import lmap_client.envs
+assert 'lmap/CurrencyExchange-v0' in gymnasium.registry and 'lmap/HopperModNoise-v0' in gymnasium.registry
+"""
+    before = {p.name: p.stat().st_mtime_ns for p in _protogen.OUT_DIR.glob("*.py*")}
+    subprocess.run([sys.executable, "-c", code], check=True)
+    assert {p.name: p.stat().st_mtime_ns for p in _protogen.OUT_DIR.glob("*.py*")} == before

@@ -1,6 +1,7 @@
 """Environments registered with gymnasium under the ``lmap/`` namespace.
 
-Importing ``lmap_client`` registers them; ``gymnasium.make("lmap/HopperModNoise-v0")`` then works.
+Importing ``lmap_client.envs`` registers them (``import lmap_client`` alone does not); then
+``gymnasium.make("lmap/HopperModNoise-v0")`` works.
 """
 
 from __future__ import annotations
