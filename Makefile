@@ -22,6 +22,7 @@ lint:
 	cargo fmt --all -- --check
 	cargo clippy --all-targets -- -D warnings
 	$(PY) -m ruff check client-py tests scripts
+	cd client-py && ../$(PY) -m mypy
 
 rust-test:
 	cargo test --workspace

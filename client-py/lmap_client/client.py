@@ -42,13 +42,16 @@ import queue
 import random
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Awaitable, Callable, Generator, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import TracebackType
 from typing import Any, Self
 
 import grpc
+import grpc.aio
 import numpy as np
+import numpy.typing as npt
 
 from .errors import (  # noqa: F401  (re-exported)
     Aborted,
@@ -76,6 +79,12 @@ from .stubs import pb, pb_grpc
 SETTINGS_FIELDS: dict[str, Any] = {f.name: f for f in pb.PlannerSettings.DESCRIPTOR.fields}
 _RETRY = object()
 
+# What ``act`` accepts as an observation: anything numpy turns into [obs_dim] floats.
+Observation = npt.ArrayLike
+# A ``recover`` hook of ``_call``: given the error and the attempt number, a response to return, ``_RETRY``, or
+# None (raise the error).
+_Recover = Callable[["LmapError", int], Any]
+
 
 @dataclass(frozen=True)
 class RetryPolicy:
@@ -99,21 +108,21 @@ NO_RETRY = RetryPolicy(max_attempts=1)
 class ActResult:
     """One decision: the first action, the whole macro, the search stats and the timings."""
 
-    action: np.ndarray  # float32 [act_dim], raw units
-    macro: np.ndarray  # float32 [macro_len, act_dim]
+    action: npt.NDArray[np.float32]  # [act_dim], raw units
+    macro: npt.NDArray[np.float32]  # [macro_len, act_dim]
     code: int
     expected_return: float
-    stats: Any  # pb.SearchStats
+    stats: pb.SearchStats
     queue_seconds: float
     search_seconds: float
     decision: int
     latency_s: float  # client-measured wall time of the call
     episode_id: str = ""
     replica: str = ""
-    response: Any = field(default=None, repr=False)  # the raw pb.ActResponse
+    response: pb.ActResponse | None = field(default=None, repr=False)  # the raw response
 
     @classmethod
-    def from_pb(cls, resp, latency_s: float, episode_id: str = "", replica: str = "") -> ActResult:
+    def from_pb(cls, resp: pb.ActResponse, latency_s: float, episode_id: str = "", replica: str = "") -> ActResult:
         action = np.asarray(resp.action, dtype=np.float32)
         macro = np.asarray(resp.macro_actions, dtype=np.float32)
         act_dim = action.size
@@ -125,7 +134,7 @@ class ActResult:
         return message_dict(self.stats)
 
 
-def message_dict(msg) -> dict[str, Any]:
+def message_dict(msg: Any) -> dict[str, Any]:
     """A flat dict of a message's fields (nested messages as dicts; unset optional fields left out)."""
     out: dict[str, Any] = {}
     for f in msg.DESCRIPTOR.fields:
@@ -141,7 +150,7 @@ def message_dict(msg) -> dict[str, Any]:
     return out
 
 
-def settings_message(overrides: dict[str, Any] | None):
+def settings_message(overrides: dict[str, Any] | None) -> pb.PlannerSettings:
     """pb.PlannerSettings from keyword overrides; ValueError on an unknown name (before any RPC)."""
     msg = pb.PlannerSettings()
     for key, value in (overrides or {}).items():
@@ -171,8 +180,9 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, int(raw)
 
 
-def _observation(obs) -> list[float]:
-    return np.asarray(obs, dtype=np.float32).ravel().tolist()
+def _observation(obs: Observation) -> list[float]:
+    values: list[float] = np.asarray(obs, dtype=np.float32).ravel().tolist()
+    return values
 
 
 def split_servers(servers: str | Sequence[str]) -> list[str]:
@@ -198,7 +208,7 @@ class _Base:
     def __init__(self, servers: str | Sequence[str], *, token: str | None = None, root_cert: str | Path | None = None,
                  tls: bool | None = None, retry: RetryPolicy | None = None, timeout_s: float = 30.0,
                  act_timeout_slack_s: float = 10.0, client_episode_ids: bool = True, vnodes: int = DEFAULT_VNODES,
-                 metadata: Iterable[tuple[str, str]] = (), channel_options: Sequence[tuple[str, Any]] = ()):
+                 metadata: Iterable[tuple[str, str]] = (), channel_options: Sequence[tuple[str, Any]] = ()) -> None:
         self.replicas = split_servers(servers)
         self.ring = HashRing(self.replicas, vnodes)
         self.retry = retry if retry is not None else RetryPolicy()
@@ -216,7 +226,7 @@ class _Base:
         self._channels: dict[str, Any] = {}
         self._stubs: dict[str, Any] = {}
 
-    def _credentials(self, address: str):
+    def _credentials(self, address: str) -> tuple[str, grpc.ChannelCredentials | None]:
         target, scheme_tls = _target(address)
         tls = self._tls if self._tls is not None else (scheme_tls or self._root_cert is not None)
         creds = grpc.ssl_channel_credentials(root_certificates=self._root_cert) if tls else None
@@ -226,7 +236,7 @@ class _Base:
         return self.ring.node_for(episode_id)
 
     def _start_request(self, episode_id: str | None, seed: int | None, budget_ms: int | None,
-                       overrides: dict[str, Any]):
+                       overrides: dict[str, Any]) -> tuple[pb.StartEpisodeRequest, str]:
         if episode_id is None:
             episode_id = new_episode_id() if self.client_episode_ids else ""
         if not episode_id and len(self.replicas) > 1:
@@ -240,7 +250,8 @@ class _Base:
         return req, replica
 
     @staticmethod
-    def _act_request(episode_id: str, obs, budget_ms, max_iterations, execute_actions):
+    def _act_request(episode_id: str, obs: Observation, budget_ms: int | None, max_iterations: int | None,
+                     execute_actions: int | None) -> pb.ActRequest:
         req = pb.ActRequest(episode_id=episode_id, observation=_observation(obs))
         if budget_ms is not None:
             req.budget_ms = int(budget_ms)
@@ -278,11 +289,11 @@ class PlannerClient(_Base):
     act_timeout_slack_s. Thread-safe (channels are shared); not fork-safe: build one per process.
     """
 
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
+    def __init__(self, servers: str | Sequence[str], **kwargs: Any) -> None:
+        super().__init__(servers, **kwargs)
         self._stub_lock = threading.Lock()
 
-    def _stub(self, replica: str):
+    def _stub(self, replica: str) -> Any:
         stub = self._stubs.get(replica)
         if stub is None:
             with self._stub_lock:  # one channel per replica even when threads share the client
@@ -295,8 +306,8 @@ class PlannerClient(_Base):
                     stub = self._stubs[replica] = pb_grpc.PlannerStub(ch)
         return stub
 
-    def _call(self, replica: str, method: str, request, *, timeout: float | None, retry: bool,
-              recover: Callable[[LmapError, int], Any] | None = None):
+    def _call(self, replica: str, method: str, request: Any, *, timeout: float | None, retry: bool,
+              recover: _Recover | None = None) -> Any:
         attempt = 0
         while True:
             attempt += 1
@@ -316,22 +327,22 @@ class PlannerClient(_Base):
                         return out
             raise err
 
-    def get_model_info(self, replica: str | None = None, timeout: float | None = None):
+    def get_model_info(self, replica: str | None = None, timeout: float | None = None) -> pb.ModelInfo:
         """pb.ModelInfo of one replica (the first by default). Retried."""
         return self._call(replica or self.replicas[0], "GetModelInfo", pb.GetModelInfoRequest(),
                           timeout=timeout or self.timeout_s, retry=True)
 
-    def get_model_infos(self) -> dict[str, Any]:
+    def get_model_infos(self) -> dict[str, pb.ModelInfo]:
         """pb.ModelInfo of every replica, by address."""
         return {r: self.get_model_info(r) for r in self.replicas}
 
     def start_episode(self, episode_id: str | None = None, seed: int | None = None, budget_ms: int | None = None,
-                      timeout: float | None = None, **overrides):
+                      timeout: float | None = None, **overrides: Any) -> tuple[pb.StartEpisodeResponse, str]:
         """(pb.StartEpisodeResponse, replica). episode_id None: a client-side uuid (or the server's, see
         client_episode_ids); "" asks the server to pick (one replica only). budget_ms: the episode's default."""
         req, replica = self._start_request(episode_id, seed, budget_ms, overrides)
 
-        def recover(err, attempt):
+        def recover(err: LmapError, attempt: int) -> object:
             if self._started_exists(err, attempt):
                 self.end_episode(req.episode_id, replica=replica)
                 return _RETRY
@@ -341,7 +352,7 @@ class PlannerClient(_Base):
                           retry=bool(req.episode_id), recover=recover)
         return resp, replica
 
-    def act(self, episode_id: str, obs, budget_ms: int | None = None, max_iterations: int | None = None,
+    def act(self, episode_id: str, obs: Observation, budget_ms: int | None = None, max_iterations: int | None = None,
             execute_actions: int | None = None, timeout: float | None = None, replica: str | None = None) -> ActResult:
         """One decision for an open episode. Never retried."""
         replica = replica or self.replica_for(episode_id)
@@ -359,7 +370,7 @@ class PlannerClient(_Base):
         return int(resp.decisions)
 
     def episode(self, seed: int | None = None, budget_ms: int | None = None, *, episode_id: str | None = None,
-                max_iterations: int | None = None, execute_actions: int | None = None, **overrides) -> Episode:
+                max_iterations: int | None = None, execute_actions: int | None = None, **overrides: Any) -> Episode:
         """Start an episode; use as ``with client.episode(...) as ep: ep.act(obs)`` (ended on exit)."""
         resp, replica = self.start_episode(episode_id, seed, budget_ms, **overrides)
         return Episode(self, resp, replica, max_iterations=max_iterations, execute_actions=execute_actions)
@@ -377,16 +388,16 @@ class PlannerClient(_Base):
     def __enter__(self) -> Self:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def __getstate__(self):  # picklable (for farm workers): channels are rebuilt lazily
+    def __getstate__(self) -> dict[str, Any]:  # picklable (for farm workers): channels are rebuilt lazily
         state = self.__dict__.copy()
         state["_channels"], state["_stubs"] = {}, {}
         del state["_stub_lock"]
         return state
 
-    def __setstate__(self, state):
+    def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._stub_lock = threading.Lock()
 
@@ -398,14 +409,16 @@ class Episode:
     server it lives on; decisions: Acts answered so far; results: every ActResult if keep_results is set.
     """
 
-    def __init__(self, backend, start_response, replica: str, *, max_iterations: int | None = None,
-                 execute_actions: int | None = None, keep_results: bool = False):
-        self._backend = backend
+    def __init__(self, backend: PlannerClient | ActStream | AsyncPlannerClient | AsyncActStream,
+                 start_response: pb.StartEpisodeResponse, replica: str, *, max_iterations: int | None = None,
+                 execute_actions: int | None = None, keep_results: bool = False) -> None:
+        # The sync backends for Episode, the async ones for AsyncEpisode.
+        self._backend: Any = backend
         self.start_response = start_response
         self.id: str = start_response.episode_id
         self.seed: int = int(start_response.seed)
         self.default_budget_ms: int = int(start_response.default_budget_ms)
-        self.settings = start_response.settings
+        self.settings: pb.PlannerSettings = start_response.settings
         self.replica = replica
         self.max_iterations = max_iterations
         self.execute_actions = execute_actions
@@ -415,20 +428,21 @@ class Episode:
         self.end_decisions: int | None = None
         self.results: list[ActResult] | None = [] if keep_results else None
 
-    def _args(self, budget_ms, max_iterations, execute_actions):
+    def _args(self, budget_ms: int | None, max_iterations: int | None,
+              execute_actions: int | None) -> tuple[int | None, int | None, int | None]:
         return (budget_ms if budget_ms is not None else (self.default_budget_ms or None),
                 max_iterations if max_iterations is not None else self.max_iterations,
                 execute_actions if execute_actions is not None else self.execute_actions)
 
-    def _record(self, result: ActResult) -> np.ndarray:
+    def _record(self, result: ActResult) -> npt.NDArray[np.float32]:
         self.last = result
         self.decisions = result.decision or self.decisions + 1
         if self.results is not None:
             self.results.append(result)
         return result.action
 
-    def act(self, obs, *, budget_ms: int | None = None, max_iterations: int | None = None,
-            execute_actions: int | None = None, timeout: float | None = None) -> np.ndarray:
+    def act(self, obs: Observation, *, budget_ms: int | None = None, max_iterations: int | None = None,
+            execute_actions: int | None = None, timeout: float | None = None) -> npt.NDArray[np.float32]:
         if self.closed:
             raise RuntimeError(f"episode {self.id} is closed")
         budget_ms, max_iterations, execute_actions = self._args(budget_ms, max_iterations, execute_actions)
@@ -441,9 +455,10 @@ class Episode:
                                    self._backend_timeout(budget_for_timeout), replica=self.replica)
         return self._record(result)
 
-    def _backend_timeout(self, budget_ms):
+    def _backend_timeout(self, budget_ms: int | None) -> float:
         client = getattr(self._backend, "client", self._backend)
-        return client._act_timeout(budget_ms, None)
+        timeout: float = client._act_timeout(budget_ms, None)
+        return timeout
 
     def close(self) -> int | None:
         """End the episode on the server (once); its decision count, None if the server no longer had it."""
@@ -459,7 +474,8 @@ class Episode:
     def __enter__(self) -> Self:
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
         try:
             self.close()
         except LmapError:
@@ -475,16 +491,16 @@ class ActStream:
     (responses are matched by request_id). Errors answer their request as typed exceptions; the stream stays
     open. Not retried. Use ``with client.stream() as s: with s.episode(...) as ep: ...``."""
 
-    def __init__(self, client: PlannerClient, replica: str):
+    def __init__(self, client: PlannerClient, replica: str) -> None:
         self.client = client
         self.replica = replica
-        self._requests: queue.Queue = queue.Queue()
+        self._requests: queue.Queue[Any] = queue.Queue()
         self._lock = threading.Lock()
         self._next_id = 0
         self._responses = client._stub(replica).ActStream(iter(self._requests.get, _END), metadata=client.metadata)
         self.closed = False
 
-    def _roundtrip(self, kind: str, msg):
+    def _roundtrip(self, kind: str, msg: Any) -> pb.StreamResponse:
         with self._lock:
             if self.closed:
                 raise RuntimeError("stream is closed")
@@ -502,15 +518,17 @@ class ActStream:
                 raise from_rpc_error(e, self.replica, "ActStream") from None
         return _stream_result(resp, rid, self.replica)
 
-    def start(self, episode_id: str | None = None, seed: int | None = None, budget_ms: int | None = None, **overrides):
+    def start(self, episode_id: str | None = None, seed: int | None = None, budget_ms: int | None = None,
+              **overrides: Any) -> pb.StartEpisodeResponse:
         """pb.StartEpisodeResponse. With several replicas a fresh id is drawn that routes to this stream's one."""
         if episode_id is None and len(self.client.replicas) > 1:
             episode_id = episode_id_for(self.client.ring, self.replica)
         req, _ = self.client._start_request(episode_id, seed, budget_ms, overrides)
         return self._roundtrip("start", req).started
 
-    def act(self, episode_id: str, obs, budget_ms: int | None = None, max_iterations: int | None = None,
+    def act(self, episode_id: str, obs: Observation, budget_ms: int | None = None, max_iterations: int | None = None,
             execute_actions: int | None = None, timeout: float | None = None, replica: str | None = None) -> ActResult:
+        """One decision over the stream (``timeout`` and ``replica`` are accepted for Episode and ignored)."""
         req = self.client._act_request(episode_id, obs, budget_ms, max_iterations, execute_actions)
         t0 = time.perf_counter()
         resp = self._roundtrip("act", req)
@@ -522,7 +540,7 @@ class ActStream:
     end = end_episode
 
     def episode(self, seed: int | None = None, budget_ms: int | None = None, *, episode_id: str | None = None,
-                max_iterations: int | None = None, execute_actions: int | None = None, **overrides) -> Episode:
+                max_iterations: int | None = None, execute_actions: int | None = None, **overrides: Any) -> Episode:
         resp = self.start(episode_id, seed, budget_ms, **overrides)
         return Episode(self, resp, self.replica, max_iterations=max_iterations, execute_actions=execute_actions)
 
@@ -539,11 +557,11 @@ class ActStream:
     def __enter__(self) -> Self:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 
-def _stream_result(resp, rid: int, replica: str):
+def _stream_result(resp: pb.StreamResponse, rid: int, replica: str) -> pb.StreamResponse:
     if resp.request_id != rid:
         raise ServerError(grpc.StatusCode.INTERNAL, f"stream answered request {resp.request_id}, expected {rid}",
                           replica=replica, method="ActStream")
@@ -559,7 +577,7 @@ def _stream_result(resp, rid: int, replica: str):
 class AsyncPlannerClient(_Base):
     """The asyncio (grpc.aio) twin of PlannerClient; create and use it inside one running event loop."""
 
-    def _stub(self, replica: str):
+    def _stub(self, replica: str) -> Any:
         stub = self._stubs.get(replica)
         if stub is None:
             target, creds = self._credentials(replica)
@@ -569,8 +587,8 @@ class AsyncPlannerClient(_Base):
             stub = self._stubs[replica] = pb_grpc.PlannerStub(ch)
         return stub
 
-    async def _call(self, replica: str, method: str, request, *, timeout: float | None, retry: bool,
-                    recover: Callable[[LmapError, int], Any] | None = None):
+    async def _call(self, replica: str, method: str, request: Any, *, timeout: float | None, retry: bool,
+                    recover: _Recover | None = None) -> Any:
         attempt = 0
         while True:
             attempt += 1
@@ -592,19 +610,20 @@ class AsyncPlannerClient(_Base):
                         return out
             raise err
 
-    async def get_model_info(self, replica: str | None = None, timeout: float | None = None):
+    async def get_model_info(self, replica: str | None = None, timeout: float | None = None) -> pb.ModelInfo:
         return await self._call(replica or self.replicas[0], "GetModelInfo", pb.GetModelInfoRequest(),
                                 timeout=timeout or self.timeout_s, retry=True)
 
-    async def get_model_infos(self) -> dict[str, Any]:
+    async def get_model_infos(self) -> dict[str, pb.ModelInfo]:
         infos = await asyncio.gather(*(self.get_model_info(r) for r in self.replicas))
         return dict(zip(self.replicas, infos, strict=True))
 
     async def start_episode(self, episode_id: str | None = None, seed: int | None = None,
-                            budget_ms: int | None = None, timeout: float | None = None, **overrides):
+                            budget_ms: int | None = None, timeout: float | None = None,
+                            **overrides: Any) -> tuple[pb.StartEpisodeResponse, str]:
         req, replica = self._start_request(episode_id, seed, budget_ms, overrides)
 
-        async def recover(err, attempt):
+        async def recover(err: LmapError, attempt: int) -> object:
             if self._started_exists(err, attempt):
                 await self.end_episode(req.episode_id, replica=replica)
                 return _RETRY
@@ -614,8 +633,8 @@ class AsyncPlannerClient(_Base):
                                 retry=bool(req.episode_id), recover=recover)
         return resp, replica
 
-    async def act(self, episode_id: str, obs, budget_ms: int | None = None, max_iterations: int | None = None,
-                  execute_actions: int | None = None, timeout: float | None = None,
+    async def act(self, episode_id: str, obs: Observation, budget_ms: int | None = None,
+                  max_iterations: int | None = None, execute_actions: int | None = None, timeout: float | None = None,
                   replica: str | None = None) -> ActResult:
         replica = replica or self.replica_for(episode_id)
         req = self._act_request(episode_id, obs, budget_ms, max_iterations, execute_actions)
@@ -632,7 +651,7 @@ class AsyncPlannerClient(_Base):
 
     def episode(self, seed: int | None = None, budget_ms: int | None = None, *, episode_id: str | None = None,
                 max_iterations: int | None = None, execute_actions: int | None = None,
-                **overrides) -> _AsyncEpisodeContext:
+                **overrides: Any) -> _AsyncEpisodeContext:
         """``async with client.episode(...) as ep`` (or ``ep = await client.episode(...)``)."""
         return _AsyncEpisodeContext(self, lambda: self.start_episode(episode_id, seed, budget_ms, **overrides),
                                     max_iterations, execute_actions)
@@ -649,15 +668,16 @@ class AsyncPlannerClient(_Base):
     async def __aenter__(self) -> Self:
         return self
 
-    async def __aexit__(self, *exc) -> None:
+    async def __aexit__(self, *exc: object) -> None:
         await self.close()
 
 
 class AsyncEpisode(Episode):
     """Episode with ``await act(obs)`` and ``await close()``."""
 
-    async def act(self, obs, *, budget_ms: int | None = None, max_iterations: int | None = None,  # type: ignore[override]
-                  execute_actions: int | None = None, timeout: float | None = None) -> np.ndarray:
+    async def act(self, obs: Observation, *, budget_ms: int | None = None,  # type: ignore[override]
+                  max_iterations: int | None = None, execute_actions: int | None = None,
+                  timeout: float | None = None) -> npt.NDArray[np.float32]:
         if self.closed:
             raise RuntimeError(f"episode {self.id} is closed")
         budget_ms, max_iterations, execute_actions = self._args(budget_ms, max_iterations, execute_actions)
@@ -681,7 +701,8 @@ class AsyncEpisode(Episode):
     async def __aenter__(self) -> Self:
         return self
 
-    async def __aexit__(self, exc_type, exc, tb) -> None:
+    async def __aexit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                        tb: TracebackType | None) -> None:
         try:
             await self.close()
         except LmapError:
@@ -690,24 +711,34 @@ class AsyncEpisode(Episode):
 
 
 class _AsyncEpisodeContext:
-    def __init__(self, backend, start, max_iterations, execute_actions):
+    """What ``AsyncPlannerClient.episode`` returns: ``async with`` it or ``await`` it for an AsyncEpisode."""
+
+    def __init__(self, backend: AsyncPlannerClient | AsyncActStream,
+                 start: Callable[[], Awaitable[pb.StartEpisodeResponse | tuple[pb.StartEpisodeResponse, str]]],
+                 max_iterations: int | None, execute_actions: int | None) -> None:
         self._backend, self._start = backend, start
-        self._kw = {"max_iterations": max_iterations, "execute_actions": execute_actions}
+        self._max_iterations, self._execute_actions = max_iterations, execute_actions
         self.episode: AsyncEpisode | None = None
 
     async def _open(self) -> AsyncEpisode:
         out = await self._start()
-        resp, replica = out if isinstance(out, tuple) else (out, self._backend.replica)
-        self.episode = AsyncEpisode(self._backend, resp, replica, **self._kw)
+        if isinstance(out, tuple):
+            resp, replica = out
+        else:
+            assert isinstance(self._backend, AsyncActStream)
+            resp, replica = out, self._backend.replica
+        self.episode = AsyncEpisode(self._backend, resp, replica, max_iterations=self._max_iterations,
+                                    execute_actions=self._execute_actions)
         return self.episode
 
-    def __await__(self):
+    def __await__(self) -> Generator[Any, None, AsyncEpisode]:
         return self._open().__await__()
 
     async def __aenter__(self) -> AsyncEpisode:
         return await self._open()
 
-    async def __aexit__(self, exc_type, exc, tb) -> None:
+    async def __aexit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                        tb: TracebackType | None) -> None:
         if self.episode is not None:
             await self.episode.__aexit__(exc_type, exc, tb)
 
@@ -715,15 +746,15 @@ class _AsyncEpisodeContext:
 class AsyncActStream:
     """The asyncio twin of ActStream (one request in flight at a time; an asyncio.Lock orders them)."""
 
-    def __init__(self, client: AsyncPlannerClient, replica: str):
+    def __init__(self, client: AsyncPlannerClient, replica: str) -> None:
         self.client = client
         self.replica = replica
-        self._call = None
+        self._call: Any = None  # the grpc.aio stream-stream call, opened by the first request
         self._lock = asyncio.Lock()
         self._next_id = 0
         self.closed = False
 
-    async def _roundtrip(self, kind: str, msg):
+    async def _roundtrip(self, kind: str, msg: Any) -> pb.StreamResponse:
         async with self._lock:
             if self.closed:
                 raise RuntimeError("stream is closed")
@@ -744,14 +775,14 @@ class AsyncActStream:
         return _stream_result(resp, rid, self.replica)
 
     async def start(self, episode_id: str | None = None, seed: int | None = None, budget_ms: int | None = None,
-                    **overrides):
+                    **overrides: Any) -> pb.StartEpisodeResponse:
         if episode_id is None and len(self.client.replicas) > 1:
             episode_id = episode_id_for(self.client.ring, self.replica)
         req, _ = self.client._start_request(episode_id, seed, budget_ms, overrides)
         return (await self._roundtrip("start", req)).started
 
-    async def act(self, episode_id: str, obs, budget_ms: int | None = None, max_iterations: int | None = None,
-                  execute_actions: int | None = None, timeout: float | None = None,
+    async def act(self, episode_id: str, obs: Observation, budget_ms: int | None = None,
+                  max_iterations: int | None = None, execute_actions: int | None = None, timeout: float | None = None,
                   replica: str | None = None) -> ActResult:
         req = self.client._act_request(episode_id, obs, budget_ms, max_iterations, execute_actions)
         t0 = time.perf_counter()
@@ -765,7 +796,7 @@ class AsyncActStream:
 
     def episode(self, seed: int | None = None, budget_ms: int | None = None, *, episode_id: str | None = None,
                 max_iterations: int | None = None, execute_actions: int | None = None,
-                **overrides) -> _AsyncEpisodeContext:
+                **overrides: Any) -> _AsyncEpisodeContext:
         return _AsyncEpisodeContext(self, lambda: self.start(episode_id, seed, budget_ms, **overrides),
                                     max_iterations, execute_actions)
 
@@ -783,7 +814,7 @@ class AsyncActStream:
     async def __aenter__(self) -> Self:
         return self
 
-    async def __aexit__(self, *exc) -> None:
+    async def __aexit__(self, *exc: object) -> None:
         await self.close()
 
 

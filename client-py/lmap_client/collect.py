@@ -10,11 +10,15 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from . import envs  # noqa: F401  (registers the environments)
 
+if TYPE_CHECKING:
+    from .datasets import Dataset
 
-def _write(ds, out: Path) -> None:
+
+def _write(ds: Dataset, out: Path) -> None:
     from .datasets import summary, write_dataset
 
     write_dataset(out, ds)
@@ -125,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
             if args.format == "d4rl":
                 ds = datasets.import_d4rl(args.src, args.env, **kw)
             elif args.format == "1r2r":
-                flag = None if args.horizon_terminals_are_timeouts is None else args.horizon_terminals_are_timeouts == "yes"
+                answer = args.horizon_terminals_are_timeouts
+                flag = None if answer is None else answer == "yes"
                 ds = datasets.import_1r2r(args.src, args.env, horizon_terminals_are_timeouts=flag, **kw)
             else:
                 ds = datasets.import_minari(args.src, args.env, **kw)

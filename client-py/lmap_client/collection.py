@@ -13,13 +13,14 @@ to that checkpoint; medium-expert = medium ++ rollouts of the best checkpoint (t
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import shutil
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -37,6 +38,11 @@ ENV_SEED_RULE = "episode k is reset with seed + k"
 
 def action_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
+
+
+def _box(space: gym.Space[Any]) -> gym.spaces.Box:
+    """The space as a Box (every lmap environment's observation and action spaces are Boxes)."""
+    return cast(gym.spaces.Box, space)
 
 
 def _env_metadata(env_id: str) -> dict[str, Any]:
@@ -59,10 +65,9 @@ def _behaviour_scores(ds: Dataset) -> None:
     ds.metadata["behaviour_return_mean"] = mean
     ds.metadata["behaviour_return_stderr"] = se
     ds.metadata["behaviour_return_cvar0.1"] = scores.cvar(returns, 0.1)
-    try:
-        ds.metadata["behaviour_normalized_score"] = float(np.mean(scores.normalized_score(ds.metadata["env_id"], returns)))
-    except ValueError:
-        pass
+    with contextlib.suppress(ValueError):  # no reference scores for the domain: raw returns only
+        norm = scores.normalized_score(ds.metadata["env_id"], returns)
+        ds.metadata["behaviour_normalized_score"] = float(np.mean(norm))
 
 
 def rollout(env_id: str, steps: int, seed: int, policy: ActorPolicy | None = None, deterministic: bool = False,
@@ -73,13 +78,15 @@ def rollout(env_id: str, steps: int, seed: int, policy: ActorPolicy | None = Non
     stored: deterministic actions have no density, so their log-probs are left out).
     """
     env = gym.make(env_id)
-    mujoco = hasattr(env.unwrapped, "data") and hasattr(env.unwrapped.data, "qpos")
+    base: Any = env.unwrapped  # a MuJoCo env has .model and .data (untyped)
+    mujoco = hasattr(base, "data") and hasattr(base.data, "qpos")
     rng = action_rng(seed)
-    obs_dim = env.observation_space.shape[0]
-    act_space = env.action_space
+    obs_dim = _box(env.observation_space).shape[0]
+    act_space = _box(env.action_space)
     act_dim = act_space.shape[0]
     a: dict[str, np.ndarray] = {
-        "observations": np.zeros((steps, obs_dim), np.float32), "next_observations": np.zeros((steps, obs_dim), np.float32),
+        "observations": np.zeros((steps, obs_dim), np.float32),
+        "next_observations": np.zeros((steps, obs_dim), np.float32),
         "actions": np.zeros((steps, act_dim), np.float32), "rewards": np.zeros(steps, np.float32),
         "terminals": np.zeros(steps, bool), "timeouts": np.zeros(steps, bool),
     }
@@ -87,8 +94,8 @@ def rollout(env_id: str, steps: int, seed: int, policy: ActorPolicy | None = Non
     if record_logp:
         a["infos/action_log_probs"] = np.zeros(steps, np.float32)
     if mujoco:
-        a["infos/qpos"] = np.zeros((steps, env.unwrapped.model.nq), np.float32)
-        a["infos/qvel"] = np.zeros((steps, env.unwrapped.model.nv), np.float32)
+        a["infos/qpos"] = np.zeros((steps, base.model.nq), np.float32)
+        a["infos/qvel"] = np.zeros((steps, base.model.nv), np.float32)
     low, high = act_space.low.astype(np.float64), act_space.high.astype(np.float64)
     uniform_logp = -float(np.sum(np.log(high - low)))
 
@@ -96,8 +103,9 @@ def rollout(env_id: str, steps: int, seed: int, policy: ActorPolicy | None = Non
     obs, _ = env.reset(seed=seed + episode)
     for i in tqdm(range(steps), disable=not progress, unit="step", desc=f"rollout {env_id}", mininterval=1.0):
         if mujoco:
-            a["infos/qpos"][i] = env.unwrapped.data.qpos
-            a["infos/qvel"][i] = env.unwrapped.data.qvel
+            a["infos/qpos"][i] = base.data.qpos
+            a["infos/qvel"][i] = base.data.qvel
+        action: np.ndarray
         if policy is None:
             action, logp = rng.uniform(low, high), uniform_logp
         else:
@@ -122,7 +130,8 @@ def rollout(env_id: str, steps: int, seed: int, policy: ActorPolicy | None = Non
                             "seed": int(seed), "env_seed_rule": ENV_SEED_RULE, "action_seed_rule": ACTION_SEED_RULE,
                             "requested_steps": int(steps)}
     if policy is None:
-        meta.update({"algorithm": "uniform-random", "behaviour_policy": "uniform-random", "sac_steps": 0, "deterministic": False})
+        meta.update({"algorithm": "uniform-random", "behaviour_policy": "uniform-random", "sac_steps": 0,
+                     "deterministic": False})
     else:
         meta.update({"algorithm": "SAC", "behaviour_policy": "sac-deterministic" if deterministic else "sac-sampled",
                      "deterministic": bool(deterministic), "sac_steps": int(policy.meta.get("sac_steps", -1)),
@@ -172,12 +181,13 @@ def random_return(env_id: str, episodes: int = RANDOM_REFERENCE_EPISODES, seed: 
     """Mean return of uniform-random actions over ``episodes`` complete episodes (the run's score floor)."""
     env = gym.make(env_id)
     rng = action_rng(seed)
+    box = _box(env.action_space)
     total = 0.0
     for k in range(episodes):
         env.reset(seed=seed + k)
         done = False
         while not done:
-            _, reward, terminated, truncated, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+            _, reward, terminated, truncated, _ = env.step(rng.uniform(box.low, box.high))
             total += float(reward)
             done = terminated or truncated
     env.close()
@@ -199,8 +209,8 @@ def pick_medium(run_dir: str | Path, lo: float = MEDIUM_RANGE[0], hi: float = ME
         for line in f:
             if line.strip():
                 rows.append(json.loads(line))
-    found = [(int(r["step"]), float(r["sto_mean"]), float(r["det_mean"]), run_dir / "actors" / f"step_{int(r['step']):08d}.npz")
-             for r in rows]
+    found = [(int(r["step"]), float(r["sto_mean"]), float(r["det_mean"]),
+              run_dir / "actors" / f"step_{int(r['step']):08d}.npz") for r in rows]
     found = [f for f in found if f[3].exists()]
     if not found:
         raise ValueError(f"{run_dir}: no checkpoint with an actor file in progress.jsonl")
@@ -272,7 +282,8 @@ def replay(run_dir: str | Path, until_step: int, progress: bool = False) -> Data
     meta: dict[str, Any] = {**_env_metadata(config["env_id"]), "source": "replay", "algorithm": "SAC",
                             "seed": int(config.get("seed", -1)), "sac_seed": int(config.get("seed", -1)),
                             "sac_steps": n, "learning_starts": int(config.get("learning_starts", -1)),
-                            "run_dir": str(run_dir), "env_seed_rule": "SB3 SAC: env.reset(seed=seed) once, then unseeded",
+                            "run_dir": str(run_dir),
+                            "env_seed_rule": "SB3 SAC: env.reset(seed=seed) once, then unseeded",
                             "resume_cuts": int(cuts.sum())}
     ds = finalize(a, meta)
     _behaviour_scores(ds)

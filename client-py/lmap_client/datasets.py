@@ -27,11 +27,13 @@ Minari datasets into the same layout.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import pickle
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import h5py
 import numpy as np
@@ -60,7 +62,8 @@ class DatasetError(ValueError):
 
 @dataclass
 class Dataset:
-    """arrays: flat keys ('observations', 'infos/qpos', ...); metadata: keys below metadata/ ('env_id', 'policy/mu.weight')."""
+    """arrays: flat keys ('observations', 'infos/qpos', ...); metadata: keys below metadata/ ('env_id',
+    'policy/mu.weight')."""
 
     arrays: dict[str, np.ndarray]
     metadata: dict[str, Any] = field(default_factory=dict)
@@ -143,8 +146,8 @@ def finalize(arrays: dict[str, np.ndarray], metadata: dict[str, Any]) -> Dataset
         returns = ds.episode_returns()
     meta.setdefault("behaviour_return_mean", float(returns.mean()) if returns.size else 0.0)
     meta.setdefault("behaviour_complete_episodes", len(ds.episode_returns(complete_only=True)))
-    for key, value in library_versions().items():
-        meta.setdefault(key, value)
+    for key, version in library_versions().items():
+        meta.setdefault(key, version)
     return ds
 
 
@@ -188,7 +191,7 @@ def read_dataset(path: str | Path) -> Dataset:
     arrays: dict[str, np.ndarray] = {}
     metadata: dict[str, Any] = {}
     with h5py.File(path, "r") as f:
-        def visit(name: str, obj) -> None:
+        def visit(name: str, obj: Any) -> None:
             if not isinstance(obj, h5py.Dataset):
                 return
             value = obj[()]
@@ -204,7 +207,10 @@ def read_dataset(path: str | Path) -> Dataset:
 # Validation
 
 
-def _env_spaces(env_id: str):
+Spaces = tuple[tuple[int, ...], tuple[int, ...], float, float]
+
+
+def _env_spaces(env_id: str) -> Spaces | None:
     """(observation shape, action shape, action low, action high) of an lmap env, or None for other ids."""
     from . import envs
 
@@ -217,14 +223,14 @@ def _env_spaces(env_id: str):
     import gymnasium as gym
 
     env = gym.make(env_id)
-    spaces = (env.observation_space.shape, env.action_space.shape, float(np.min(env.action_space.low)),
-              float(np.max(env.action_space.high)))
+    obs_space, act_space = cast(gym.spaces.Box, env.observation_space), cast(gym.spaces.Box, env.action_space)
+    spaces = (obs_space.shape, act_space.shape, float(np.min(act_space.low)), float(np.max(act_space.high)))
     env.close()
     _SPACE_CACHE[env_id] = spaces
     return spaces
 
 
-_SPACE_CACHE: dict[str, Any] = {}
+_SPACE_CACHE: dict[str, Spaces] = {}
 
 
 def validate_dataset(ds: Dataset) -> tuple[list[str], list[str]]:
@@ -282,8 +288,8 @@ def validate_dataset(ds: Dataset) -> tuple[list[str], list[str]]:
     if spaces is not None:
         obs_shape, act_shape, low, high = spaces
         if a["observations"].shape[1:] != obs_shape:
-            errors.append(f"observations: shape {a['observations'].shape}, expected (N, {', '.join(map(str, obs_shape))}) "
-                          f"for {env_id}")
+            dims = ", ".join(map(str, obs_shape))
+            errors.append(f"observations: shape {a['observations'].shape}, expected (N, {dims}) for {env_id}")
         if "actions" in a:
             if a["actions"].shape[1:] != act_shape:
                 errors.append(f"actions: shape {a['actions'].shape}, expected (N, {', '.join(map(str, act_shape))}) "
@@ -321,7 +327,7 @@ def validate_dataset(ds: Dataset) -> tuple[list[str], list[str]]:
             message = (f"next_observations: differs from the next row's observations inside an episode at "
                        f"{mismatch.size} row(s), first at row {int(mismatch[0])}")
             (errors if source in OWN_SOURCES else warnings_).append(message)
-    if source in ("rollout", "random") and spaces is not None:
+    if source in ("rollout", "random") and spaces is not None and isinstance(env_id, str):
         from . import envs
 
         if envs.env_profile(env_id).mujoco:
@@ -362,10 +368,8 @@ def summary(ds: Dataset) -> dict[str, Any]:
     if returns.size:
         out.update({"return_mean": float(returns.mean()), "return_median": float(np.median(returns)),
                     "return_min": float(returns.min()), "return_max": float(returns.max())})
-        try:
+        with contextlib.suppress(ValueError):  # no reference scores for the domain
             out["normalized_mean"] = float(np.mean(scores.normalized_score(str(out["env_id"]), returns)))
-        except ValueError:
-            pass
     return out
 
 
@@ -375,7 +379,8 @@ def concatenate(parts: list[Dataset], metadata: dict[str, Any]) -> Dataset:
     for p in parts[1:]:
         keys &= set(p.arrays)
     arrays = {k: np.concatenate([p.arrays[k] for p in parts]) for k in sorted(keys)}
-    cut, offset = [], 0
+    cut: list[int] = []
+    offset = 0
     for p in parts:
         cut.extend(offset + r for r in p.cut_rows())
         offset += len(p)
@@ -521,7 +526,7 @@ def import_1r2r(src: str | Path, env_id: str, max_episode_steps: int | None = No
     return finalize(arrays, meta)
 
 
-def _minari_episodes_raw(path: Path):
+def _minari_episodes_raw(path: Path) -> Iterator[dict[str, np.ndarray]]:
     """Episodes of a Minari HDF5 dataset directory (``.../data/main_data.hdf5``) read without minari."""
     file = path / "data" / "main_data.hdf5" if path.is_dir() else path
     if path.is_dir() and not file.exists():
@@ -537,7 +542,7 @@ def _minari_episodes_raw(path: Path):
             yield {k: g[k][()] for k in ("observations", "actions", "rewards", "terminations", "truncations")}
 
 
-def _minari_episodes_api(path_or_id: str):
+def _minari_episodes_api(path_or_id: str) -> Iterator[dict[str, np.ndarray]]:
     import minari
 
     path = Path(path_or_id)
@@ -573,7 +578,8 @@ def import_minari(path_or_id: str | Path, env_id: str, use_api: bool | None = No
         obs = ep["observations"]
         steps = len(ep["actions"])
         if len(obs) != steps + 1:
-            raise DatasetError(str(path_or_id), [f"observations: {len(obs)} rows for {steps} actions, expected {steps + 1}"])
+            problem = f"observations: {len(obs)} rows for {steps} actions, expected {steps + 1}"
+            raise DatasetError(str(path_or_id), [problem])
         terminals = ep["terminations"].reshape(-1).astype(bool)
         timeouts = ep["truncations"].reshape(-1).astype(bool) & ~terminals
         if steps and not (terminals[-1] or timeouts[-1]):

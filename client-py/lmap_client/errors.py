@@ -30,6 +30,8 @@ UNAUTHENTICATED        Unauthenticated
 
 from __future__ import annotations
 
+from typing import Any
+
 import grpc
 
 FIELD_KEY = "lmap-error-field"
@@ -57,7 +59,8 @@ class LmapError(Exception):
             parts.append(f"({', '.join(extra)})")
         return " ".join(parts)
 
-    def __reduce__(self):  # picklable across farm worker processes
+    def __reduce__(self) -> tuple[type[LmapError], tuple[grpc.StatusCode, str, str, str, str, str]]:
+        # picklable across farm worker processes
         return (self.__class__, (self.code, self.message, self.field, self.reason, self.replica, self.method))
 
 
@@ -156,7 +159,7 @@ def make_error(code: grpc.StatusCode | int, message: str = "", field: str = "", 
     return error_class(code, reason)(code, message, field, reason, replica, method)
 
 
-def _metadata_value(metadata, key: str) -> str:
+def _metadata_value(metadata: Any, key: str) -> str:
     for item in metadata or ():
         k, v = (item.key, item.value) if hasattr(item, "key") else item
         if k == key:

@@ -31,12 +31,16 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import gymnasium as gym
 import numpy as np
+import numpy.typing as npt
 
 from . import scores
+
+if TYPE_CHECKING:
+    from .client import ActStream, Episode, PlannerClient
 
 CSV_COLUMNS = [
     "episode", "env_seed", "planner_seed", "policy", "return", "normalized_score", "length", "terminated",
@@ -96,18 +100,33 @@ class FarmConfig:
 # --------------------------------------------------------------------------------------------------- policies
 
 
+class _Policy(Protocol):
+    """One episode loop's policy: ``begin`` an episode, ``decide`` the actions to execute, ``end`` it."""
+
+    name: str
+
+    def begin(self, env_seed: int) -> dict[str, Any]: ...
+
+    def decide(self, obs: npt.NDArray[Any]) -> tuple[npt.NDArray[Any], dict[str, Any]]: ...
+
+    def end(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
 class _RandomPolicy:
     name = "random"
 
-    def __init__(self, cfg: FarmConfig, env: gym.Env):
-        self.low = env.action_space.low.astype(np.float64)
-        self.high = env.action_space.high.astype(np.float64)
+    def __init__(self, cfg: FarmConfig, env: gym.Env[Any, Any]) -> None:
+        box = cast(gym.spaces.Box, env.action_space)
+        self.low = box.low.astype(np.float64)
+        self.high = box.high.astype(np.float64)
 
     def begin(self, env_seed: int) -> dict[str, Any]:
         self.rng = action_rng(env_seed)
         return {}
 
-    def decide(self, obs) -> tuple[np.ndarray, dict[str, Any]]:
+    def decide(self, obs: npt.NDArray[Any]) -> tuple[npt.NDArray[Any], dict[str, Any]]:
         return self.rng.uniform(self.low, self.high)[None, :], {}
 
     def end(self) -> None:
@@ -120,13 +139,13 @@ class _RandomPolicy:
 class _ActorPolicy(_RandomPolicy):
     name = "actor"
 
-    def __init__(self, cfg: FarmConfig, env: gym.Env):
+    def __init__(self, cfg: FarmConfig, env: gym.Env[Any, Any]) -> None:
         from .policy import ActorPolicy
 
         self.actor = ActorPolicy.load(cfg.policy.split(":", 1)[1])
         self.deterministic = cfg.deterministic
 
-    def decide(self, obs):
+    def decide(self, obs: npt.NDArray[Any]) -> tuple[npt.NDArray[Any], dict[str, Any]]:
         action, _ = self.actor.act(obs, None if self.deterministic else self.rng)
         return np.asarray(action)[None, :], {}
 
@@ -137,15 +156,15 @@ class _LmapPolicy:
     # same Act can be asked again; a starved machine (workers starting up) can cause it once.
     DEADLINE_RETRIES = 2
 
-    def __init__(self, cfg: FarmConfig, env: gym.Env):
+    def __init__(self, cfg: FarmConfig, env: gym.Env[Any, Any]) -> None:
         from .client import PlannerClient
 
         self.cfg = cfg
         self.client = PlannerClient(cfg.servers, token=cfg.token, root_cert=cfg.root_cert, tls=cfg.tls)
-        self.streams: dict[str, Any] = {}
-        self.ep = None
+        self.streams: dict[str, ActStream] = {}
+        self.ep: Episode | None = None
 
-    def _backend(self, episode_id: str):
+    def _backend(self, episode_id: str) -> PlannerClient | ActStream:
         if not self.cfg.stream:
             return self.client
         replica = self.client.replica_for(episode_id)
@@ -158,24 +177,28 @@ class _LmapPolicy:
 
         eid = new_episode_id()
         backend = self._backend(eid)
-        self.ep = backend.episode(seed=planner_seed(env_seed), budget_ms=self.cfg.budget_ms, episode_id=eid,
-                                  max_iterations=self.cfg.max_iterations,
-                                  execute_actions=self.cfg.execute_actions, **self.cfg.overrides)
-        return {"planner_seed": self.ep.seed, "episode_id": self.ep.id, "replica": self.ep.replica}
+        ep = self.ep = backend.episode(seed=planner_seed(env_seed), budget_ms=self.cfg.budget_ms, episode_id=eid,
+                                       max_iterations=self.cfg.max_iterations,
+                                       execute_actions=self.cfg.execute_actions, **self.cfg.overrides)
+        return {"planner_seed": ep.seed, "episode_id": ep.id, "replica": ep.replica}
 
-    def decide(self, obs):
+    def decide(self, obs: npt.NDArray[Any]) -> tuple[npt.NDArray[Any], dict[str, Any]]:
         from .errors import DeadlineExceeded
 
+        ep = self.ep
+        if ep is None:
+            raise RuntimeError("decide before begin: no episode is open")
         retries = 0
         while True:
             try:
-                self.ep.act(obs)
+                ep.act(obs)
                 break
             except DeadlineExceeded:
                 if retries == self.DEADLINE_RETRIES:
                     raise
                 retries += 1
-        last = self.ep.last
+        last = ep.last
+        assert last is not None  # set by the act above
         k = max(1, min(self.cfg.execute_actions, last.macro.shape[0]))
         actions = last.macro[:k] if self.cfg.execute_actions > 1 else last.action[None, :]
         return actions, {"iterations": last.stats.iterations, "budget_cut": last.stats.budget_cut,
@@ -192,7 +215,7 @@ class _LmapPolicy:
         self.client.close()
 
 
-def _make_policy(cfg: FarmConfig, env: gym.Env):
+def _make_policy(cfg: FarmConfig, env: gym.Env[Any, Any]) -> _Policy:
     if cfg.policy == "lmap":
         return _LmapPolicy(cfg, env)
     if cfg.policy == "random":
@@ -203,7 +226,7 @@ def _make_policy(cfg: FarmConfig, env: gym.Env):
 # ----------------------------------------------------------------------------------------------------- worker
 
 
-def _percentile(values, q: float) -> float:
+def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
 
@@ -221,7 +244,7 @@ class EpisodeWorker:
     def run(self, k: int) -> dict[str, Any]:
         cfg = self.cfg
         env_seed = cfg.seed + k
-        row: dict[str, Any] = {c: "" for c in CSV_COLUMNS}
+        row: dict[str, Any] = dict.fromkeys(CSV_COLUMNS, "")
         row.update(episode=k, env_seed=env_seed, policy=self.policy.name, worker=self.worker)
         latencies: list[float] = []
         infos: list[dict[str, Any]] = []
@@ -341,7 +364,7 @@ class FarmResult:
                 "wall_s": self.wall_s, "csv_columns": CSV_COLUMNS}
 
 
-def _mean_se(values) -> dict[str, float] | None:
+def _mean_se(values: Iterable[Any]) -> dict[str, float] | None:
     values = [v for v in values if isinstance(v, int | float) and not math.isnan(v)]
     if not values:
         return None
@@ -356,7 +379,9 @@ def summarize(cfg: FarmConfig, rows: list[dict[str, Any]]) -> dict[str, Any]:
     if not ok:
         return out
     returns = [r["return"] for r in ok]
-    out["return"] = {**_mean_se(returns), f"cvar{cfg.alpha:g}": scores.cvar(returns, cfg.alpha),
+    return_mean_se = _mean_se(returns)
+    assert return_mean_se is not None  # ok is not empty
+    out["return"] = {**return_mean_se, f"cvar{cfg.alpha:g}": scores.cvar(returns, cfg.alpha),
                      "min": float(np.min(returns)), "max": float(np.max(returns))}
     norm = [r["normalized_score"] for r in ok]
     out["normalized_score"] = _mean_se(norm)
@@ -379,7 +404,7 @@ def summarize(cfg: FarmConfig, rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def format_summary(s: dict[str, Any]) -> str:
-    def pm(d, fmt="{:.2f}"):
+    def pm(d: dict[str, float] | None, fmt: str = "{:.2f}") -> str:
         return "n/a" if d is None else f"{fmt.format(d['mean'])} ± {fmt.format(d['stderr'])}"
 
     a = f"cvar{s['alpha']:g}"
@@ -416,7 +441,7 @@ def write_outputs(result: FarmResult, out_dir: str | Path, plots: bool = False) 
     return written
 
 
-def _json_default(o):
+def _json_default(o: object) -> object:
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, Path):

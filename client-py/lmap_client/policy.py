@@ -8,8 +8,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
+
+Array = npt.NDArray[np.float32]
+Layer = tuple[Array, Array]  # (W [out, in], b [out])
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
@@ -17,8 +22,7 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 class ActorPolicy:
     """layers: [(W, b), ...] hidden ReLU layers; mu and log_std heads map the last hidden to actions."""
 
-    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]], mu: tuple[np.ndarray, np.ndarray],
-                 log_std: tuple[np.ndarray, np.ndarray], meta: dict | None = None):
+    def __init__(self, layers: list[Layer], mu: Layer, log_std: Layer, meta: dict[str, Any] | None = None) -> None:
         self.layers = layers
         self.mu = mu
         self.log_std = log_std
@@ -26,13 +30,13 @@ class ActorPolicy:
 
     @property
     def obs_dim(self) -> int:
-        return self.layers[0][0].shape[1]
+        return int(self.layers[0][0].shape[1])
 
     @property
     def act_dim(self) -> int:
-        return self.mu[0].shape[0]
+        return int(self.mu[0].shape[0])
 
-    def _heads(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _heads(self, obs: npt.ArrayLike) -> tuple[Array, Array]:
         h = np.asarray(obs, dtype=np.float32)
         for w, b in self.layers:
             h = np.maximum(h @ w.T + b, 0.0)
@@ -40,7 +44,7 @@ class ActorPolicy:
         log_std = np.clip(h @ self.log_std[0].T + self.log_std[1], LOG_STD_MIN, LOG_STD_MAX)
         return mu, log_std
 
-    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> tuple[np.ndarray, float]:
+    def act(self, obs: npt.ArrayLike, rng: np.random.Generator | None = None) -> tuple[Array, float]:
         """An action in [-1, 1]^A and its log-probability; deterministic (tanh(mu)) when rng is None."""
         mu, log_std = self._heads(obs)
         if rng is None:
@@ -55,13 +59,13 @@ class ActorPolicy:
         return action, float(np.sum(gauss - log_det))
 
     def save(self, path: str | Path) -> None:
-        arrays: dict[str, np.ndarray] = {}
+        arrays: dict[str, npt.NDArray[Any]] = {}
         for i, (w, b) in enumerate(self.layers):
             arrays[f"hidden{i}.weight"], arrays[f"hidden{i}.bias"] = w, b
         arrays["mu.weight"], arrays["mu.bias"] = self.mu
         arrays["log_std.weight"], arrays["log_std.bias"] = self.log_std
         arrays["meta"] = np.frombuffer(json.dumps(self.meta, sort_keys=True).encode(), dtype=np.uint8)
-        np.savez_compressed(path, **arrays)
+        np.savez_compressed(path, allow_pickle=False, **arrays)
 
     @classmethod
     def load(cls, path: str | Path) -> ActorPolicy:
@@ -72,11 +76,14 @@ class ActorPolicy:
             return cls(layers, (z["mu.weight"], z["mu.bias"]), (z["log_std.weight"], z["log_std.bias"]), meta)
 
     @classmethod
-    def from_sb3(cls, model, meta: dict | None = None) -> ActorPolicy:
+    def from_sb3(cls, model: Any, meta: dict[str, Any] | None = None) -> ActorPolicy:
         """Export the actor of a stable-baselines3 SAC model."""
         actor = model.policy.actor
         linears = [m for m in actor.latent_pi if hasattr(m, "weight")]
-        t = lambda p: p.detach().cpu().numpy().astype(np.float32)
+
+        def t(p: Any) -> Array:
+            return np.asarray(p.detach().cpu().numpy(), dtype=np.float32)
+
         layers = [(t(m.weight), t(m.bias)) for m in linears]
         return cls(layers, (t(actor.mu.weight), t(actor.mu.bias)),
                    (t(actor.log_std.weight), t(actor.log_std.bias)), meta)

@@ -31,7 +31,9 @@ class EvalResult:
 def evaluate_actor(policy: ActorPolicy, env_id: str, episodes: int, seed: int) -> EvalResult:
     """Episodes with the deterministic (tanh(mu)) and the sampled actor, seeds seed, seed+1, ..."""
     env = gym.make(env_id)
-    det, sto, lengths = [], [], []
+    det: list[float] = []
+    sto: list[float] = []
+    lengths: list[int] = []
     for mode in ("deterministic", "stochastic"):
         for k in range(episodes):
             rng = None if mode == "deterministic" else np.random.default_rng(seed + k)
@@ -70,7 +72,8 @@ def train_sac(env_id: str, run_dir: Path, total_steps: int, seed: int, checkpoin
         model = SAC("MlpPolicy", env, seed=seed, learning_starts=learning_starts, device="cpu", verbose=0)
         (run_dir / "config.json").write_text(json.dumps({
             "env_id": env_id, "seed": seed, "total_steps": total_steps, "learning_starts": learning_starts,
-            "checkpoint_every": checkpoint_every, "eval_episodes": eval_episodes, "algorithm": "SAC (stable-baselines3 defaults)",
+            "checkpoint_every": checkpoint_every, "eval_episodes": eval_episodes,
+            "algorithm": "SAC (stable-baselines3 defaults)",
         }, indent=2))
 
     started = time.time()

@@ -9,8 +9,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any, overload
 
 import numpy as np
+import numpy.typing as npt
+
+# Returns: a list or a 1-d array of floats.
+Returns = Sequence[float] | npt.NDArray[Any]
 
 # D4RL gym_mujoco ref_min_score (random policy) / ref_max_score (expert), per domain.
 D4RL_REF: dict[str, tuple[float, float]] = {
@@ -40,15 +45,23 @@ def reference_scores(name: str) -> tuple[float, float]:
     return D4RL_REF[domain]
 
 
-def normalized_score(name: str, returns, ref: tuple[float, float] | None = None):
-    """100 (R - R_random) / (R_expert - R_random), elementwise; ``ref`` overrides the D4RL pair."""
+@overload
+def normalized_score(name: str, returns: float, ref: tuple[float, float] | None = None) -> float: ...
+@overload
+def normalized_score(name: str, returns: Returns,
+                     ref: tuple[float, float] | None = None) -> npt.NDArray[np.float64]: ...
+def normalized_score(name: str, returns: float | Returns,
+                     ref: tuple[float, float] | None = None) -> float | npt.NDArray[np.float64]:
+    """100 (R - R_random) / (R_expert - R_random), elementwise; ``ref`` overrides the D4RL pair.
+
+    A float for one return, an array for a sequence of them."""
     lo, hi = ref if ref is not None else reference_scores(name)
     r = np.asarray(returns, dtype=np.float64)
     out = 100.0 * (r - lo) / (hi - lo)
     return float(out) if out.ndim == 0 else out
 
 
-def cvar(returns: Sequence[float], alpha: float = 0.1) -> float:
+def cvar(returns: Returns, alpha: float = 0.1) -> float:
     """Mean of the worst ceil(alpha * n) returns (at least one): CVaR_alpha of the return distribution."""
     r = np.sort(np.asarray(returns, dtype=np.float64))
     if r.size == 0:
@@ -59,7 +72,7 @@ def cvar(returns: Sequence[float], alpha: float = 0.1) -> float:
     return float(r[:k].mean())
 
 
-def mean_stderr(values: Sequence[float]) -> tuple[float, float]:
+def mean_stderr(values: Returns) -> tuple[float, float]:
     """Mean and standard error std(ddof=1)/sqrt(n); the error is 0 for a single value."""
     v = np.asarray(values, dtype=np.float64)
     if v.size == 0:
@@ -69,7 +82,7 @@ def mean_stderr(values: Sequence[float]) -> tuple[float, float]:
     return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size))
 
 
-def summarize(returns: Sequence[float], name: str | None = None, alpha: float = 0.1) -> dict[str, float]:
+def summarize(returns: Returns, name: str | None = None, alpha: float = 0.1) -> dict[str, float]:
     """Mean ± s.e., CVaR_alpha, min/max of raw returns; D4RL-normalised mean ± s.e. where the domain has one."""
     mean, se = mean_stderr(returns)
     out = {"episodes": float(len(returns)), "return_mean": mean, "return_stderr": se,

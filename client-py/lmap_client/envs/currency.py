@@ -22,10 +22,11 @@ on purpose: the randomness comes from the seeded ``self.np_random`` (1R2R used t
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import numpy.typing as npt
 
 HORIZON = 20
 INITIAL_MONEY = 100.0
@@ -35,25 +36,26 @@ DT = 1.0
 MIN_MONEY = 0.1
 
 
-class CurrencyExchange(gym.Env):
+class CurrencyExchange(gym.Env[npt.NDArray[np.float64], npt.NDArray[np.float32]]):
     """See the module docstring. Observation (t, m, p) float64, action Box(-1, 1, (1,))."""
 
-    metadata: ClassVar[dict] = {"render_modes": []}
+    metadata = {"render_modes": []}  # noqa: RUF012  (gymnasium.Env declares it an instance attribute)
 
-    def __init__(self, horizon: int = HORIZON):
+    def __init__(self, horizon: int = HORIZON) -> None:
         self.horizon = int(horizon)
         self.observation_space = gym.spaces.Box(np.zeros(3), np.array([float(self.horizon), 100.0, 5.0]),
                                                 dtype=np.float64)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.state = np.array([0.0, INITIAL_MONEY, INIT_PRICE_MU])
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[npt.NDArray[np.float64], dict[str, Any]]:
         super().reset(seed=seed)
         price = self.np_random.normal(loc=INIT_PRICE_MU, scale=INIT_PRICE_SIGMA)
         self.state = np.array([0.0, INITIAL_MONEY, float(price)])
         return self.state.copy(), {}
 
-    def step(self, action):
+    def step(self, action: npt.ArrayLike) -> tuple[npt.NDArray[np.float64], float, bool, bool, dict[str, Any]]:
         t, m, p = self.state
         q = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], 0.0, 1.0))
         m_next = m * (1.0 - q)

@@ -40,10 +40,11 @@ imported and regenerated HIV data agree.
 from __future__ import annotations
 
 import warnings
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import numpy.typing as npt
 from scipy.integrate import ODEintWarning, odeint
 
 HORIZON = 50
@@ -79,7 +80,7 @@ def dsdt(s: np.ndarray, t: float, eps1: float, eps2: float) -> np.ndarray:
     ])
 
 
-def efficacies(action: np.ndarray, noise: np.ndarray) -> tuple[float, float]:
+def efficacies(action: npt.ArrayLike, noise: np.ndarray) -> tuple[float, float]:
     """Noisy clipped (eps1, eps2) for an action and the two standard-normal-scaled draws N(0, 0.15^2)."""
     a = np.asarray(action, dtype=np.float64).reshape(2)
     eps1 = (a[0] + 1.0) / 2.0 * MAX_EPS1
@@ -94,7 +95,8 @@ def efficacies(action: np.ndarray, noise: np.ndarray) -> tuple[float, float]:
 def integrate(state: np.ndarray, eps1: float, eps2: float) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ODEintWarning)
-        return odeint(dsdt, state, [0.0, DT_DAYS], args=(eps1, eps2), mxstep=1000)[-1]
+        out: np.ndarray = odeint(dsdt, state, [0.0, DT_DAYS], args=(eps1, eps2), mxstep=1000)[-1]
+        return out
 
 
 def reward_of(state: np.ndarray, eps1: float, eps2: float) -> float:
@@ -102,24 +104,25 @@ def reward_of(state: np.ndarray, eps1: float, eps2: float) -> float:
     return float((-0.1 * V - 2e4 * eps1**2 - 2e3 * eps2**2 + 1e3 * E) / 1e6 - 1.0)
 
 
-class HIVTreatment(gym.Env):
+class HIVTreatment(gym.Env[npt.NDArray[np.float64], npt.NDArray[np.float32]]):
     """See the module docstring. Observation log10(state) (float64, 6), action Box(-1, 1, (2,))."""
 
-    metadata: ClassVar[dict] = {"render_modes": []}
+    metadata = {"render_modes": []}  # noqa: RUF012  (gymnasium.Env declares it an instance attribute)
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.observation_space = gym.spaces.Box(-5.0, 8.0, shape=(6,), dtype=np.float64)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self.state = INITIAL_STATE.copy()
         self.t = 0
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[npt.NDArray[np.float64], dict[str, Any]]:
         super().reset(seed=seed)
         self.state = INITIAL_STATE.copy()
         self.t = 0
         return np.log10(self.state), {"t": 0}
 
-    def step(self, action):
+    def step(self, action: npt.ArrayLike) -> tuple[npt.NDArray[np.float64], float, bool, bool, dict[str, Any]]:
         self.t += 1
         noise = np.array([self.np_random.normal(scale=DOSAGE_NOISE), self.np_random.normal(scale=DOSAGE_NOISE)])
         eps1, eps2 = efficacies(action, noise)

@@ -13,10 +13,11 @@ and 1R2R) gave +1. The wrapper adds +1 on a terminating step so returns match th
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, SupportsFloat, cast
 
 import gymnasium as gym
 import numpy as np
+import numpy.typing as npt
 
 # Force bounds in newtons, per base environment and noise level (1R2R's mod/high classes).
 NOISE_BOUNDS: dict[str, dict[str, float]] = {
@@ -36,10 +37,11 @@ _BASE_KWARGS: dict[str, dict[str, Any]] = {
 }
 
 
-class NoisyLocomotion(gym.Wrapper):
+class NoisyLocomotion(gym.Wrapper[npt.NDArray[np.float64], npt.NDArray[np.float32], npt.NDArray[np.float64],
+                                  npt.NDArray[np.float32]]):
     """A gymnasium v5 locomotion task with the 1R2R random-walk push and the v3 reward scale."""
 
-    def __init__(self, base: str, noise: str = "none", seed: int | None = None, **kwargs: Any):
+    def __init__(self, base: str, noise: str = "none", seed: int | None = None, **kwargs: Any) -> None:
         if base not in NOISE_BOUNDS:
             raise ValueError(f"base: unknown locomotion task {base!r}; expected one of {sorted(NOISE_BOUNDS)}")
         if noise not in NOISE_BOUNDS[base]:
@@ -52,20 +54,26 @@ class NoisyLocomotion(gym.Wrapper):
         self.force = 0.0
         self._force_rng = np.random.default_rng(None if seed is None else seed + FORCE_SEED_OFFSET)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[npt.NDArray[np.float64], dict[str, Any]]:
         if seed is not None:
             self._force_rng = np.random.default_rng(seed + FORCE_SEED_OFFSET)
         obs, info = self.env.reset(seed=seed, options=options)
         self.force = 0.0
-        self.unwrapped.data.xfrc_applied[:] = 0.0
+        self._data().xfrc_applied[:] = 0.0
         info["force"] = self.force
         return obs, info
 
-    def step(self, action):
+    def _data(self) -> Any:
+        """The base MuJoCo env's ``mujoco.MjData`` (untyped)."""
+        return cast(Any, self.unwrapped).data
+
+    def step(self, action: npt.NDArray[np.float32]
+             ) -> tuple[npt.NDArray[np.float64], SupportsFloat, bool, bool, dict[str, Any]]:
         if self.bound > 0.0:
             step = self.bound * NOISE_STEP
             self.force = float(np.clip(self.force + self._force_rng.uniform(-1.0, 1.0) * step, -self.bound, self.bound))
-            xfrc = self.unwrapped.data.xfrc_applied
+            xfrc = self._data().xfrc_applied
             xfrc[:] = 0.0
             xfrc[:, 0] = self.force
         obs, reward, terminated, truncated, info = self.env.step(action)
