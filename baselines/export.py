@@ -25,8 +25,8 @@ _POLICY_PY = Path(__file__).resolve().parents[1] / "client-py" / "lmap_client" /
 
 
 def _actor_policy_class():
-    """lmap_client.policy.ActorPolicy, loaded from its file: it needs numpy only, while importing the
-    lmap_client package would pull in its gymnasium 1.4 environments (this venv has gymnasium 1.0)."""
+    """lmap_client.policy.ActorPolicy, loaded from its file: lmap_client is not installed in this venv (its
+    pinned gymnasium 1.4 conflicts with d3rlpy's gymnasium 1.0), and policy.py needs numpy only."""
     spec = importlib.util.spec_from_file_location("lmap_client_policy", _POLICY_PY)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

@@ -14,7 +14,7 @@
 #      libraries copied to docker/.prebuilt (the Dockerfile's `prebuilt` stage; why: docker/README.md);
 #   3. a local debian:bookworm-slim made with debootstrap --variant=minbase (cached in
 #      $LMAP_BUILD_DIR/rootfs and in buildah's storage; an existing image of that name is reused);
-#   4. buildah bud docker/server.Dockerfile --build-arg BINARY_FROM=prebuilt -> localhost/lmap-server:dev;
+#   4. buildah bud docker/server.Dockerfile --build-arg BINARY_FROM=prebuilt -> lmap-server:dev;
 #   5. buildah run of that image on loopback ports with the checkpoint mounted read-only, checks, cleanup.
 # Everything runs with --storage-driver vfs --isolation chroot (no daemon, no overlay, no user namespaces).
 set -euo pipefail
@@ -33,10 +33,11 @@ while [ $# -gt 0 ]; do
   shift
 done
 
-IMAGE=${LMAP_IMAGE:-localhost/lmap-server:dev}
-WORKER_IMAGE=${LMAP_WORKER_IMAGE:-localhost/lmap-worker:dev}
+# Plain image names: buildah keeps local images under its own default prefix and finds them by these names.
+IMAGE=${LMAP_IMAGE:-lmap-server:dev}
+WORKER_IMAGE=${LMAP_WORKER_IMAGE:-lmap-worker:dev}
 BASE=${LMAP_BASE_IMAGE:-debian:bookworm-slim}
-BUILD_DIR=${LMAP_BUILD_DIR:-/var/tmp/lmap-build}
+BUILD_DIR=${LMAP_BUILD_DIR:-$ROOT/docker/.build}   # git-ignored, outside both build contexts
 PY=${PYTHON:-$ROOT/.venv/bin/python}
 B=(buildah --storage-driver vfs)
 mkdir -p "$BUILD_DIR"
@@ -76,13 +77,13 @@ step "3. base image $BASE"
 if "${B[@]}" inspect --type image "$BASE" >/dev/null 2>&1; then
   echo "using the existing $BASE"
 else
+  # The host's own Debian mirror (its apt sources) if it names one, else debootstrap's default.
   mirror=$(awk '/^URIs:/{print $2; exit}' /etc/apt/sources.list.d/debian.sources 2>/dev/null || true)
   [ -n "$mirror" ] || mirror=$(awk '/^deb /{print $2; exit}' /etc/apt/sources.list 2>/dev/null || true)
-  mirror=${mirror:-http://deb.debian.org/debian}
   if [ ! -x "$BUILD_DIR/rootfs/bin/bash" ]; then
     rm -rf "$BUILD_DIR/rootfs.partial"
-    echo "debootstrap --variant=minbase bookworm from $mirror"
-    debootstrap --variant=minbase bookworm "$BUILD_DIR/rootfs.partial" "$mirror" > "$BUILD_DIR/debootstrap.log"
+    echo "debootstrap --variant=minbase bookworm ${mirror:-(default mirror)}"
+    debootstrap --variant=minbase bookworm "$BUILD_DIR/rootfs.partial" ${mirror:+"$mirror"} > "$BUILD_DIR/debootstrap.log"
     mv "$BUILD_DIR/rootfs.partial" "$BUILD_DIR/rootfs"
   fi
   ctr=$("${B[@]}" from scratch)
@@ -91,7 +92,7 @@ else
   # What debian:bookworm-slim leaves out, roughly: docs, man pages, apt lists and caches.
   rm -rf "$mnt"/usr/share/doc/* "$mnt"/usr/share/man/* "$mnt"/var/lib/apt/lists/* "$mnt"/var/cache/apt/*.bin
   "${B[@]}" config --cmd /bin/bash --env PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin "$ctr"
-  "${B[@]}" commit -q "$ctr" "docker.io/library/$BASE" >/dev/null
+  "${B[@]}" commit -q "$ctr" "$BASE" >/dev/null
   "${B[@]}" rm "$ctr" >/dev/null
 fi
 

@@ -5,10 +5,15 @@ S + k + 10^6, see envs/mujoco_noise.py), and actions are sampled from
 ``np.random.default_rng(np.random.SeedSequence(S, spawn_key=(1,)))``, a stream independent of every reset
 seed. A file records them in ``metadata/seed``, ``metadata/env_seed_rule``, ``metadata/action_seed_rule``.
 
-Recipes (shared/docs/ENVIRONMENTS.md): medium = rollouts of the first checkpoint whose *sampled-action*
-mean return lies in [0.3, 0.45] x the D4RL expert reference (where the domain has none, the same fraction
-of the way from the uniform-random return to the run's best checkpoint); medium-replay = the run's replay buffer up
-to that checkpoint; medium-expert = medium ++ rollouts of the best checkpoint (the "expert").
+Recipes, D4RL's three dataset kinds rebuilt from one online SAC run (whose checkpoints keep the actor only):
+medium = rollouts of the first checkpoint whose *sampled-action* mean return lies in ``MEDIUM_RANGE`` =
+[0.3, 0.45] x the D4RL expert reference return (about a third of it; the references are
+``scores.D4RL_REF``: hopper 3234.3, walker2d 4592.3, halfcheetah 12135.0). Where the domain has no reference
+(HIV, currency) the window is the same fraction of the way from the uniform-random return (100 episodes) to
+the run's best checkpoint. medium-replay = the run's replay buffer up to that checkpoint; medium-expert =
+medium ++ rollouts of the best checkpoint (the "expert"), equally many rows each. Sizes are reduced for CPUs
+(e.g. 300k medium transitions instead of D4RL's 1M), and every file records its seeds, sizes, behaviour
+score, library versions and noise level in ``metadata/*``.
 """
 
 from __future__ import annotations
