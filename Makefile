@@ -21,7 +21,7 @@ test: setup lint rust-test py-test
 lint:
 	cargo fmt --all -- --check
 	cargo clippy --all-targets -- -D warnings
-	$(PY) -m ruff check client-py tests scripts
+	$(PY) -m ruff check client-py tests scripts baselines
 	cd client-py && ../$(PY) -m mypy
 
 rust-test:

@@ -94,7 +94,7 @@ def export_actor(algo, observations: np.ndarray, path: str | os.PathLike, meta: 
           f"(tolerance {TOLERANCE:g})", flush=True)
     if not np.isfinite(diff) or diff > TOLERANCE:
         raise RuntimeError(f"exported actor disagrees with d3rlpy.predict: max abs diff {diff:.3e} > {TOLERANCE:g}")
-    return {"n_obs": int(len(x)), "max_abs_diff": diff, "tolerance": TOLERANCE,
+    return {"n_obs": len(x), "max_abs_diff": diff, "tolerance": TOLERANCE,
             "hidden_layers": [int(w.shape[0]) for w, _ in layers]}
 
 

@@ -31,7 +31,8 @@ def table(ds: str) -> str:
     runs = sorted((d for d in ev.iterdir() if (d / "results.json").exists()),
                   key=lambda d: (ORDER.get(d.name.split("-s")[0], 9), d.name))
     lines = [f"### {ds}", "",
-             "| method | seed | normalized score | return | length | latency p50 / p99 (ms) | steps | batch | train wall (s) | steps/s |",
+             "| method | seed | normalized score | return | length | latency p50 / p99 (ms) | steps | batch "
+             "| train wall (s) | steps/s |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     pooled: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     steps_of: dict[str, set] = defaultdict(set)

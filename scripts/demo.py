@@ -93,7 +93,8 @@ def main() -> None:
         metrics_url = f"http://127.0.0.1:{metrics_port}/metrics"
         page = urllib.request.urlopen(metrics_url, timeout=5).read().decode()
         acts = [line for line in page.splitlines() if line.startswith("lmap_act_duration_seconds_count")]
-        print(f"\ndemo: metrics page {metrics_url} ({len(page.splitlines())} lines; {acts[0] if acts else 'no Act yet'})")
+        first = acts[0] if acts else "no Act yet"
+        print(f"\ndemo: metrics page {metrics_url} ({len(page.splitlines())} lines; {first})")
     finally:
         code = stop(server)
         print(f"demo: server stopped (exit code {code}); log at {log}")

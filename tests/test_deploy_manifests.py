@@ -19,6 +19,7 @@ import re
 from pathlib import Path
 
 import yaml
+
 from test_deploy_support import DOCKER, ROOT
 
 K8S = DOCKER / "k8s"
@@ -64,7 +65,8 @@ def test_deployment_probes_drain_and_resources():
     (c,) = pod["containers"]
     env = _env(c)
     ports = {p["name"]: p["containerPort"] for p in c["ports"]}
-    assert env["LMAP_LISTEN"].endswith(f":{ports['grpc']}") and env["LMAP_METRICS_LISTEN"].endswith(f":{ports['metrics']}")
+    assert env["LMAP_LISTEN"].endswith(f":{ports['grpc']}")
+    assert env["LMAP_METRICS_LISTEN"].endswith(f":{ports['metrics']}")
     # gRPC health probes: readiness and startup on the planner service, liveness on the server.
     for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
         assert c[probe]["grpc"]["port"] == ports["grpc"], probe
@@ -120,7 +122,8 @@ def test_compose_passes_the_compose_spec_and_wires_the_stack():
         assert s["build"]["dockerfile"] == "docker/server.Dockerfile"
         assert "lmap-healthcheck" in s["healthcheck"]["test"][1]
         grace = int(s["stop_grace_period"].rstrip("s"))
-        assert grace > int(s["environment"]["LMAP_DRAIN_TIMEOUT_S"]) > int(s["environment"]["LMAP_MAX_BUDGET_MS"]) / 1000
+        drain, max_budget = int(s["environment"]["LMAP_DRAIN_TIMEOUT_S"]), int(s["environment"]["LMAP_MAX_BUDGET_MS"])
+        assert grace > drain > max_budget / 1000
     worker = services["worker"]
     assert worker["depends_on"]["server-1"]["condition"] == "service_healthy"
     assert "server-1:50051,server-2:50051" in worker["command"][0]
@@ -163,7 +166,8 @@ def test_dockerfiles():
     assert re.search(r"^ARG RUST_IMAGE=rust:[0-9.]+-bookworm$", server, flags=re.MULTILINE)
     assert re.search(r'^HEALTHCHECK .*\n\s+CMD \["/usr/local/bin/lmap-healthcheck"', server, flags=re.MULTILINE)
     assert "scripts/install_libtorch.sh" in server
-    pin = re.search(r"^VERSION=(\S+)$", (ROOT / "scripts" / "install_libtorch.sh").read_text(), flags=re.MULTILINE).group(1)
+    script = (ROOT / "scripts" / "install_libtorch.sh").read_text()
+    pin = re.search(r"^VERSION=(\S+)$", script, flags=re.MULTILINE).group(1)
     assert pin == "2.13.0"
     assert "grpcio-health-checking" in worker
     for ignore in ("server.Dockerfile.dockerignore", "worker.Dockerfile.dockerignore"):

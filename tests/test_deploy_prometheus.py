@@ -16,6 +16,7 @@ Needs ``prometheus`` and ``promtool`` (scripts/setup.sh installs Debian's promet
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
@@ -27,6 +28,7 @@ import urllib.request
 import numpy as np
 import pytest
 import yaml
+
 from lmap_client.client import PlannerClient
 from lmap_client.errors import DeadlineExceeded, InvalidArgument
 from test_deploy_support import (
@@ -177,10 +179,9 @@ def _drive(address: str) -> int:
                 for _ in range(4):
                     ep.act(obs)
                     acts += 1
-                try:  # a cut (best so far at the deadline) or, at worst, no decision at all
+                # a cut (best so far at the deadline) or, at worst, no decision at all
+                with contextlib.suppress(DeadlineExceeded):
                     ep.act(obs, budget_ms=1, max_iterations=100000)
-                except DeadlineExceeded:
-                    pass
                 acts += 1
                 with pytest.raises(InvalidArgument):
                     ep.act(np.zeros(3, dtype=np.float32))

@@ -26,6 +26,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+
 from lmap_client.farm import CSV_COLUMNS, FarmConfig, evaluate
 from lmap_client.routing import HashRing
 from test_deploy_support import ROOT, Server, make_checkpoint, metric_sum

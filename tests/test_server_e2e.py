@@ -25,6 +25,7 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
+
 from lmap_client.client import PlannerClient
 from lmap_client.errors import EpisodeNotFound, InvalidArgument
 
@@ -170,4 +171,4 @@ def test_real_server_plans_reports_metrics_and_drains_on_sigterm(server):
     assert any(m.startswith("shutting down") for m in messages)
     assert messages[-1] == "exit 0"
     # The effective configuration is logged, and no secret could be in it.
-    assert any("effective configuration" == m for m in messages)
+    assert any(m == "effective configuration" for m in messages)

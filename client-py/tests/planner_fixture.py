@@ -27,13 +27,13 @@ from lmap_client.errors import FIELD_KEY, REASON_KEY
 from lmap_client.stubs import pb, pb_grpc
 
 ID_RE = re.compile(r"^[A-Za-z0-9._:-]+$")
-DEFAULTS = {"root_candidates": 16, "root_keep_ratio": 0.5, "outcome_samples": 4, "codes_per_state": 8, "keep_ratio": 0.5,
-                "depth": 3, "iterations": 50, "exploration": 1.0, "widening_alpha": 0.5, "widening_epsilon": 1.0,
-                "leaf_parallelism": 1, "selection": "uct", "compat": "lmap", "widening": True, "parallel_expansion": False,
-                "no_search": False, "tree_discount": 0.99, "reroot_tolerance": 0.05}
-LIMITS = {"min_budget_ms": 1, "max_budget_ms": 10_000, "default_budget_ms": 20, "max_iterations": 10_000, "max_depth": 8,
-              "max_root_candidates": 256, "max_sessions": 64, "max_tree_nodes": 1 << 20, "max_episode_id_len": 64,
-              "max_message_bytes": 4 << 20, "session_idle_ttl_s": 60}
+DEFAULTS = {"root_candidates": 16, "root_keep_ratio": 0.5, "outcome_samples": 4, "codes_per_state": 8,
+            "keep_ratio": 0.5, "depth": 3, "iterations": 50, "exploration": 1.0, "widening_alpha": 0.5,
+            "widening_epsilon": 1.0, "leaf_parallelism": 1, "selection": "uct", "compat": "lmap", "widening": True,
+            "parallel_expansion": False, "no_search": False, "tree_discount": 0.99, "reroot_tolerance": 0.05}
+LIMITS = {"min_budget_ms": 1, "max_budget_ms": 10_000, "default_budget_ms": 20, "max_iterations": 10_000,
+          "max_depth": 8, "max_root_candidates": 256, "max_sessions": 64, "max_tree_nodes": 1 << 20,
+          "max_episode_id_len": 64, "max_message_bytes": 4 << 20, "session_idle_ttl_s": 60}
 
 
 class Abort(Exception):
@@ -66,7 +66,7 @@ class FixturePlannerServicer(pb_grpc.PlannerServicer):
 
     # ---- plumbing
     def _enter(self, method: str, context) -> None:
-        md = {k: v for k, v in (context.invocation_metadata() if context is not None else ())}
+        md = dict(context.invocation_metadata() if context is not None else ())
         with self.lock:
             self.calls[method] += 1
             self.metadata.append(md)

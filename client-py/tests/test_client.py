@@ -9,7 +9,6 @@ import time
 import grpc
 import numpy as np
 import pytest
-from planner_fixture import expected_macro
 
 from lmap_client import errors
 from lmap_client.client import (
@@ -21,6 +20,7 @@ from lmap_client.client import (
     parse_override,
     settings_message,
 )
+from planner_fixture import expected_macro
 
 FAST_RETRY = RetryPolicy(max_attempts=4, initial_backoff_s=0.001, max_backoff_s=0.002)
 C = grpc.StatusCode

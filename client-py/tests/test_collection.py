@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 import pytest
-from conftest import make_run
 
+from conftest import make_run
 from lmap_client import collect
 from lmap_client.collection import build, pick_medium, replay, resume_cuts, rollout
 from lmap_client.datasets import check_file, validate_dataset

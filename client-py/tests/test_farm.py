@@ -9,9 +9,8 @@ import os
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import tiny_actor
-from planner_fixture import expected_macro
 
+from conftest import tiny_actor
 from lmap_client import evaluate as cli
 from lmap_client.farm import (
     CSV_COLUMNS,
@@ -23,6 +22,7 @@ from lmap_client.farm import (
     write_outputs,
 )
 from lmap_client.routing import HashRing
+from planner_fixture import expected_macro
 
 ENV = "lmap/CurrencyExchange-v0"
 
@@ -77,10 +77,12 @@ def test_random_and_actor_over_two_workers(tmp_path, actor_path):
         actor = tiny_actor(3, 1, seed=4)
         for r in res.rows:
             rng = action_rng(r["env_seed"])
-            if policy == "random":
-                choose = lambda obs, d, rng=rng: [rng.uniform(np.array([-1.0]), np.array([1.0]))]
-            else:
-                choose = lambda obs, d, rng=rng, actor=actor: [actor.act(obs, rng)[0]]
+
+            def choose(obs, d, rng=rng, actor=actor, policy=policy):
+                if policy == "random":
+                    return [rng.uniform(np.array([-1.0]), np.array([1.0]))]
+                return [actor.act(obs, rng)[0]]
+
             ret, n = _replay(ENV, 100 + r["episode"], choose)
             assert r["env_seed"] == 100 + r["episode"]
             assert r["return"] == pytest.approx(ret, abs=1e-9) and r["length"] == n == r["decisions"]

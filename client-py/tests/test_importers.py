@@ -189,8 +189,9 @@ def test_minari_api_dataset(tmp_path, monkeypatch):
                              rewards=list(e["rewards"]), terminations=list(e["terminations"]),
                              truncations=list(e["truncations"]), infos={}) for k, e in enumerate(eps)]
     minari.create_dataset_from_buffers("lmaptest/currency-v0", buffers, env=gym.make(ENV), eval_env=gym.make(ENV),
-                                       algorithm_name="test", data_format="hdf5", author="lmap tests", code_permalink="lmap",
-                                       author_email="tests@lmap.invalid", description="importer test")
+                                       algorithm_name="test", data_format="hdf5", author="lmap tests",
+                                       code_permalink="lmap", author_email="tests@lmap.invalid",
+                                       description="importer test")
     expected = expected_from(eps)
     by_id = import_minari("lmaptest/currency-v0", ENV, use_api=True)
     by_path = import_minari(tmp_path / "root" / "lmaptest" / "currency-v0", ENV, use_api=True)

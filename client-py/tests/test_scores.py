@@ -11,7 +11,8 @@ def test_d4rl_normalized_score_constants():
     assert scores.normalized_score("hopper-medium-v2", -20.272305) == pytest.approx(0.0)
     # Hand-computed: 100 * (1000 + 20.272305) / (3234.3 + 20.272305).
     assert scores.normalized_score("Hopper", 1000.0) == pytest.approx(31.348_890_40, abs=1e-6)
-    assert scores.normalized_score("lmap/Walker2dHighNoise-v0", 1.629008 + 0.5 * (4592.3 - 1.629008)) == pytest.approx(50.0)
+    half = 1.629008 + 0.5 * (4592.3 - 1.629008)
+    assert scores.normalized_score("lmap/Walker2dHighNoise-v0", half) == pytest.approx(50.0)
     assert scores.normalized_score("lmap/HalfCheetahNoNoise-v0", 12135.0) == pytest.approx(100.0)
     assert scores.normalized_score("halfcheetah", -280.178953) == pytest.approx(0.0)
     np.testing.assert_allclose(scores.normalized_score("walker2d", [1.629008, 4592.3]), [0.0, 100.0])
