@@ -20,26 +20,11 @@ use std::collections::HashMap;
 use serde::{Deserialize, Serialize};
 use tch::Kind;
 
+pub use lmap_planner::DecodedBatch;
+
 use crate::checkpoint::Checkpoint;
 use crate::engine::{Cache, FusedDecoder, FusedPrior};
 use crate::ModelError;
-
-/// Decoded (s, z, z') rows, row-major.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct Decoded {
-    /// [n] return-to-go of token 0 (depends on s and z only).
-    pub r0: Vec<f32>,
-    /// [n, obs_dim] token-0 state reconstruction.
-    pub s0: Vec<f32>,
-    /// [n, macro_len·act_dim] the macro of code z, raw action units.
-    pub macro0: Vec<f32>,
-    /// [n] token-1 return (empty when decoded without outcomes).
-    pub r1: Vec<f32>,
-    /// [n, obs_dim] predicted state after the macro (empty without outcomes).
-    pub s1: Vec<f32>,
-    /// [n] predicted terminal probability of token 1 (empty without outcomes).
-    pub p_term: Vec<f32>,
-}
 
 /// Numeric precision of inference.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -363,7 +348,7 @@ impl InferenceModel {
         states: &[f32],
         codes: &[u32],
         outcomes: Option<&[u32]>,
-    ) -> Result<Decoded, ModelError> {
+    ) -> Result<DecodedBatch, ModelError> {
         let n = self.check_states(states)?;
         self.check_codes("codes", codes, n)?;
         if let Some(out) = outcomes {
@@ -434,7 +419,7 @@ impl InferenceModel {
                 .collect()
         };
         let norm = &self.checkpoint.manifest.normalization;
-        let mut decoded = Decoded {
+        let mut decoded = DecodedBatch {
             r0: column(&token0, 0, 1),
             s0: column(&token0, 1, o),
             macro0: norm.denormalize_actions(&column(&token0, 1 + o, m)),

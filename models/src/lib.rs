@@ -19,7 +19,7 @@ pub mod vqvae;
 pub use checkpoint::{Checkpoint, Manifest};
 pub use config::{EnvConfig, ModelConfig, TokenShape};
 pub use dataset::{Normalizer, RawDataset, TokenDataset};
-pub use inference::{Decoded, InferenceModel};
+pub use inference::{DecodedBatch, InferenceModel};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {

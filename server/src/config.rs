@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use clap::{Parser, ValueEnum};
 use serde::{Deserialize, Serialize};
 
-use crate::planner::PlannerConfig;
+use lmap_planner::PlannerConfig;
 
 /// A secret string: `Debug` and `Serialize` print `<redacted>`.
 #[derive(Clone, Default, PartialEq, Eq, Deserialize)]

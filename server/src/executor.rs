@@ -43,7 +43,7 @@ use tokio::sync::{oneshot, watch};
 use crate::config::ExecutorConfig;
 use crate::error::ServeError;
 use crate::metrics as m;
-use crate::planner::{
+use lmap_planner::{
     Decision, EpisodeSearch, Evaluator, ModelRequest, ModelResponse, ModelSpec, PlannerError, Poll,
     RequestKind,
 };

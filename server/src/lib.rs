@@ -1,5 +1,5 @@
-//! lmap-server: the planner (pure search over an [`planner::Evaluator`]), and, built on it, the
-//! model executor, sessions and the gRPC service.
+//! lmap-server: the model executor, sessions and the gRPC service, built on the pure search of
+//! [`lmap_planner`] and the models of [`lmap_models`].
 //!
 //! Threads: tokio runs the gRPC handlers (validation, sessions, deadlines); one OS thread (the
 //! planner thread, [`executor`]) owns the evaluator and runs every search's tree code, merging
@@ -11,7 +11,6 @@ pub mod executor;
 pub mod layer;
 pub mod metrics;
 pub mod model;
-pub mod planner;
 pub mod proto;
 pub mod server;
 pub mod service;

@@ -3,9 +3,7 @@
 use lmap_models::transformer::block_flops_per_token;
 use lmap_models::InferenceModel;
 
-use crate::planner::{
-    DecodedBatch, EvalError, Evaluator, ModelRequest, ModelResponse, ModelSpec, RequestKind,
-};
+use lmap_planner::{EvalError, Evaluator, ModelRequest, ModelResponse, ModelSpec, RequestKind};
 
 /// A checkpoint answering planner requests. Owns libtorch state, so it lives on one thread.
 pub struct ModelEvaluator {
@@ -63,20 +61,11 @@ impl Evaluator for ModelEvaluator {
                 states,
                 codes,
                 outcomes,
-            } => {
-                let d = self
-                    .model
-                    .decode(states, codes, outcomes.as_deref())
-                    .map_err(err)?;
-                Ok(ModelResponse::Decoded(DecodedBatch {
-                    r0: d.r0,
-                    s0: d.s0,
-                    macro0: d.macro0,
-                    r1: d.r1,
-                    s1: d.s1,
-                    p_term: d.p_term,
-                }))
-            }
+            } => self
+                .model
+                .decode(states, codes, outcomes.as_deref())
+                .map(ModelResponse::Decoded)
+                .map_err(err),
         }
     }
 }

@@ -17,10 +17,10 @@ use crate::config::ServerConfig;
 use crate::executor::{EvaluatorFactory, ExecState, Executor};
 use crate::layer::CountLayer;
 use crate::metrics as m;
-use crate::planner::{Evaluator, ModelSpec};
 use crate::proto::{self, planner_server::PlannerServer};
 use crate::service::{Core, ModelIdentity, ObsNormalizer, PlannerService};
 use crate::sessions::{SessionLimits, Sessions};
+use lmap_planner::{Evaluator, ModelSpec};
 
 /// What the server serves: model sizes, identity, normalizer, and how to build the evaluator
 /// (on the planner thread).

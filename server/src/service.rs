@@ -19,9 +19,9 @@ use crate::config::ServerConfig;
 use crate::error::{code_label, ServeError};
 use crate::executor::{ActJob, ActOutcome, Executor, SearchSlot};
 use crate::metrics as m;
-use crate::planner::{Compat, EpisodeSearch, ModelSpec, PlannerConfig, PlannerMode, Selection};
 use crate::proto::{self, planner_server::Planner};
 use crate::sessions::{NewSession, Sessions};
+use lmap_planner::{Compat, EpisodeSearch, ModelSpec, PlannerConfig, PlannerMode, Selection};
 
 /// What is served, for `GetModelInfo`.
 #[derive(Debug, Clone)]
@@ -311,7 +311,7 @@ pub fn apply_overrides(
     }
     c.max_nodes = c.max_nodes.min(l.max_tree_nodes);
     c.validate(spec).map_err(|e| match e {
-        crate::planner::PlannerError::Config { field, reason } => {
+        lmap_planner::PlannerError::Config { field, reason } => {
             let wire = if field == "leaf_batch" {
                 "leaf_parallelism"
             } else {

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use crate::error::{Gone, ServeError};
 use crate::executor::SearchSlot;
 use crate::metrics as m;
-use crate::planner::{EpisodeSearch, PlannerConfig};
+use lmap_planner::{EpisodeSearch, PlannerConfig};
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())

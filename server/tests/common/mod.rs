@@ -7,10 +7,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
+use lmap_planner::fake::{RandomWorld, WorldEvaluator};
+use lmap_planner::{EvalError, Evaluator, ModelRequest, ModelResponse, ModelSpec};
 use lmap_server::config::ServerConfig;
 use lmap_server::error::{FIELD_KEY, REASON_KEY};
-use lmap_server::planner::fake::{RandomWorld, WorldEvaluator};
-use lmap_server::planner::{EvalError, Evaluator, ModelRequest, ModelResponse, ModelSpec};
 use lmap_server::proto::planner_client::PlannerClient;
 use lmap_server::proto::{self};
 use lmap_server::server::{self, Backend, Running};

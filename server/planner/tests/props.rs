@@ -1,7 +1,7 @@
 //! Property tests: invariants of the tree over random fake models and random configurations.
 
-use lmap_server::planner::fake::{RandomWorld, WorldEvaluator};
-use lmap_server::planner::{
+use lmap_planner::fake::{RandomWorld, WorldEvaluator};
+use lmap_planner::{
     plan, Compat, DecisionSnapshot, EpisodeSearch, ManualClock, ModelSpec, PlannerConfig, Selection,
 };
 use proptest::prelude::*;

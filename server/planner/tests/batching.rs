@@ -2,8 +2,8 @@
 //! exactly the trees and actions of each search evaluated alone, one row per call; and
 //! leaf-parallel rounds fill batches inside a single search.
 
-use lmap_server::planner::fake::{FakeDecode, FakeWorld, RandomWorld, WorldEvaluator};
-use lmap_server::planner::{
+use lmap_planner::fake::{FakeDecode, FakeWorld, RandomWorld, WorldEvaluator};
+use lmap_planner::{
     Decision, EpisodeSearch, Evaluator, ManualClock, ModelRequest, ModelResponse, ModelSpec,
     PlannerConfig, Poll, RequestKind, TreeSnapshot,
 };
@@ -233,8 +233,7 @@ fn leaf_parallel_rounds_fill_batches() {
         let mut s =
             EpisodeSearch::with_clock(Fresh.spec(), config, 7, Box::new(ManualClock::new()))
                 .unwrap();
-        let d =
-            lmap_server::planner::decide(&mut ev, &mut s, &[0.0, 0.0], None, Some(100), 0).unwrap();
+        let d = lmap_planner::decide(&mut ev, &mut s, &[0.0, 0.0], None, Some(100), 0).unwrap();
         assert_eq!(d.stats.depth_built, 3);
         assert!(d.stats.online_expansions > 0);
         // Outcome-probability rows per call once pre-construction (3 levels × 3 calls) is done.

@@ -1,4 +1,4 @@
-//! The L-MAP planner: pre-construction of a latent search space and Monte Carlo tree search over
+//! lmap-planner, the L-MAP planner: pre-construction of a latent search space and Monte Carlo tree search over
 //! VQ-VAE codes (ALGORITHM §4–5). A pure library: no I/O, no threads, no async runtime, no tch.
 //!
 //! # Driving a search

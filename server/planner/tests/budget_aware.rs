@@ -1,8 +1,8 @@
 //! Budget-aware expansion: pre-construct fewer levels and let the search expand deeper nodes
 //! online, where its selections go.
 
-use lmap_server::planner::fake::{RandomWorld, WorldEvaluator};
-use lmap_server::planner::{decide, EpisodeSearch, ModelSpec, PlannerConfig};
+use lmap_planner::fake::{RandomWorld, WorldEvaluator};
+use lmap_planner::{decide, EpisodeSearch, ModelSpec, PlannerConfig};
 
 fn spec() -> ModelSpec {
     ModelSpec {
@@ -13,11 +13,7 @@ fn spec() -> ModelSpec {
     }
 }
 
-fn decode_rows(
-    prebuild: u32,
-    depth: u32,
-    leaf_batch: u32,
-) -> (u64, lmap_server::planner::Decision) {
+fn decode_rows(prebuild: u32, depth: u32, leaf_batch: u32) -> (u64, lmap_planner::Decision) {
     let mut ev = WorldEvaluator::new(RandomWorld::new(spec(), 5));
     let config = PlannerConfig {
         depth,
@@ -55,7 +51,7 @@ fn fewer_prebuilt_levels_expand_online_and_still_reach_full_depth() {
 fn online_expansion_rounds_batch_leaves() {
     let (_, one) = decode_rows(1, 4, 1);
     let (_, batched) = decode_rows(1, 4, 8);
-    let calls = |d: &lmap_server::planner::Decision| d.stats.model_calls.decode_two.calls;
+    let calls = |d: &lmap_planner::Decision| d.stats.model_calls.decode_two.calls;
     assert!(
         calls(&batched) * 3 < calls(&one),
         "{} vs {} decode calls",

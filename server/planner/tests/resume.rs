@@ -1,7 +1,7 @@
 //! An aborted decision keeps its tree: a decision at the same observation resumes it.
 
-use lmap_server::planner::fake::{RandomWorld, WorldEvaluator};
-use lmap_server::planner::{plan, EpisodeSearch, Evaluator, ModelSpec, PlannerConfig, Poll};
+use lmap_planner::fake::{RandomWorld, WorldEvaluator};
+use lmap_planner::{plan, EpisodeSearch, Evaluator, ModelSpec, PlannerConfig, Poll};
 
 fn spec() -> ModelSpec {
     ModelSpec {

@@ -4,8 +4,8 @@
 
 use std::time::Duration;
 
-use lmap_server::planner::fake::{FakeDecode, FakeWorld, RandomWorld, WorldEvaluator};
-use lmap_server::planner::{
+use lmap_planner::fake::{FakeDecode, FakeWorld, RandomWorld, WorldEvaluator};
+use lmap_planner::{
     decide, plan, ChanceSnapshot, Clock, Compat, DecisionSnapshot, EpisodeSearch, Evaluator,
     ManualClock, ModelRequest, ModelResponse, ModelSpec, PlannerConfig, PlannerError, PlannerMode,
     Poll, RequestKind, Selection, TreeSnapshot,
@@ -83,11 +83,7 @@ fn run<W: FakeWorld>(
     seed: u64,
     obs: &[f32],
     cap: u32,
-) -> (
-    lmap_server::planner::Decision,
-    TreeSnapshot,
-    WorldEvaluator<W>,
-) {
+) -> (lmap_planner::Decision, TreeSnapshot, WorldEvaluator<W>) {
     let mut ev = WorldEvaluator::new(world);
     let spec = ev.spec();
     let mut s =
@@ -486,7 +482,7 @@ fn drive_timed(
     ev: &mut WorldEvaluator<RandomWorld>,
     s: &mut EpisodeSearch,
     clock: &ManualClock,
-) -> lmap_server::planner::Decision {
+) -> lmap_planner::Decision {
     let obs_dim = ev.spec().obs_dim;
     let mut resp = None;
     loop {

@@ -111,6 +111,51 @@ mod tests {
         }
     }
 
+    /// Pearson's chi-square of observed counts against expected probabilities.
+    fn chi_square(
+        counts: &[(Vec<u32>, f64)],
+        seen: &std::collections::HashMap<Vec<u32>, u32>,
+    ) -> f64 {
+        let n: u32 = seen.values().sum();
+        let mut x2 = 0.0;
+        for (key, p) in counts {
+            let e = p * n as f64;
+            let o = *seen.get(key).unwrap_or(&0) as f64;
+            x2 += (o - e).powi(2) / e;
+        }
+        let unexpected: u32 = seen
+            .iter()
+            .filter(|(k, _)| !counts.iter().any(|(c, _)| c == *k))
+            .map(|(_, v)| *v)
+            .sum();
+        assert_eq!(unexpected, 0, "draws outside the support: {seen:?}");
+        x2
+    }
+
+    #[test]
+    fn without_replacement_draws_ordered_pairs_with_sequential_probabilities() {
+        // Sequential renormalized sampling of 2 codes from [0.5, 0, 0.25, 0.25]: P(a, b) =
+        // p_a · p_b / (1 − p_a). Picking in index order, or uniformly, would fail this.
+        let row = [0.5, 0.0, 0.25, 0.25];
+        let expected = vec![
+            (vec![0, 2], 0.25),
+            (vec![0, 3], 0.25),
+            (vec![2, 0], 1.0 / 6.0),
+            (vec![2, 3], 1.0 / 12.0),
+            (vec![3, 0], 1.0 / 6.0),
+            (vec![3, 2], 1.0 / 12.0),
+        ];
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut seen = std::collections::HashMap::new();
+        for _ in 0..12_000 {
+            let c = without_replacement(&mut rng, &row, 2, "t").unwrap();
+            *seen.entry(c).or_insert(0u32) += 1;
+        }
+        // 5 degrees of freedom: P(χ² > 20.5) = 0.001.
+        let x2 = chi_square(&expected, &seen);
+        assert!(x2 < 20.5, "chi-square {x2} for {seen:?}");
+    }
+
     #[test]
     fn with_replacement_follows_the_probabilities() {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
