@@ -15,10 +15,10 @@ use lmap_models::inference::{InferenceOptions, Precision};
 use lmap_models::measure::{hopper_manifest, matmul_gflops};
 use lmap_models::transformer::block_flops_per_token;
 use lmap_models::InferenceModel;
-use lmap_server::model::ModelEvaluator;
-use lmap_server::planner::{
+use lmap_planner::{
     decide, Compat, Decision, EpisodeSearch, Evaluator, PlannerConfig, RequestKind,
 };
+use lmap_server::model::ModelEvaluator;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind};
@@ -237,18 +237,108 @@ fn planner_bench(
     Ok(())
 }
 
-/// Median decision latency of the official planner (reference/official-latency.md), seconds, by
-/// (width, depth): single thread, same machine kind, random-init hopper models.
-fn official_latency(width: usize, depth: u32) -> Option<f64> {
-    match (width, depth) {
-        (512, 2) => Some(0.590),
-        (512, 3) => Some(3.893),
-        (512, 4) => Some(31.90),
-        (128, 2) => Some(0.079),
-        (128, 3) => Some(0.425),
-        (128, 4) => Some(3.926),
-        _ => None,
+/// The CPU this runs on: `/proc/cpuinfo`'s model name and its AMX / AVX-512 flags.
+#[derive(Debug, Clone, Default)]
+struct CpuId {
+    model: String,
+    amx_bf16: bool,
+    avx512_bf16: bool,
+    avx512f: bool,
+}
+
+impl CpuId {
+    fn read() -> CpuId {
+        let text = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let field = |name: &str| {
+            text.lines()
+                .find(|l| l.starts_with(name))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+                .unwrap_or_default()
+        };
+        let flags = field("flags");
+        let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+        CpuId {
+            model: field("model name"),
+            amx_bf16: has("amx_bf16"),
+            avx512_bf16: has("avx512_bf16"),
+            avx512f: has("avx512f"),
+        }
     }
+
+    fn describe(&self) -> String {
+        let mut flags = Vec::new();
+        for (on, name) in [
+            (self.amx_bf16, "amx_bf16"),
+            (self.avx512_bf16, "avx512_bf16"),
+            (self.avx512f, "avx512f"),
+        ] {
+            if on {
+                flags.push(name);
+            }
+        }
+        let flags = if flags.is_empty() {
+            "no AVX-512".to_string()
+        } else {
+            flags.join(" ")
+        };
+        format!("{} ({flags})", self.model)
+    }
+}
+
+/// The official planner's median decision latency measured on one CPU (docs/official-reference.md).
+struct OfficialReference {
+    /// How the docs name the CPU.
+    cpu: &'static str,
+    /// Whether a CPU is the one it was measured on.
+    matches: fn(&CpuId) -> bool,
+    /// Seconds by (width, depth).
+    latency: &'static [((usize, u32), f64)],
+}
+
+const OFFICIAL_REFERENCES: [OfficialReference; 2] = [
+    OfficialReference {
+        cpu: "Intel Xeon with AVX-512 and AMX",
+        matches: |c| c.amx_bf16,
+        latency: &[
+            ((512, 2), 0.590),
+            ((512, 3), 3.893),
+            ((512, 4), 31.90),
+            ((128, 2), 0.079),
+            ((128, 3), 0.425),
+            ((128, 4), 3.926),
+        ],
+    },
+    OfficialReference {
+        cpu: "Intel(R) Xeon(R) Processor @ 2.00GHz, AVX-512F, no AMX",
+        matches: |c| {
+            c.model == "Intel(R) Xeon(R) Processor @ 2.00GHz" && !c.amx_bf16 && !c.avx512_bf16
+        },
+        latency: &[
+            ((128, 2), 0.192),
+            ((128, 3), 0.870),
+            ((128, 4), 6.64),
+            ((512, 3), 5.28),
+        ],
+    },
+];
+
+/// The reference measured on this CPU, if there is one.
+fn official_reference(cpu: &CpuId) -> Option<&'static OfficialReference> {
+    OFFICIAL_REFERENCES.iter().find(|r| (r.matches)(cpu))
+}
+
+/// Median decision latency of the official planner on this CPU, seconds, by (width, depth).
+fn official_latency(
+    reference: Option<&OfficialReference>,
+    width: usize,
+    depth: u32,
+) -> Option<f64> {
+    reference?
+        .latency
+        .iter()
+        .find(|(k, _)| *k == (width, depth))
+        .map(|(_, s)| *s)
 }
 
 /// The official model at a width: 4 layers each, 4 heads, K = 512, code dimension 512.
@@ -342,9 +432,18 @@ fn speedup_bench(
 ) -> Result<()> {
     println!("lmap-bench speedup: the official planner's decision, step by step cheaper (one run, 1 thread)");
     println!("official settings M=16 λ=0.5 N=4 B=4 μ=0.5, 100 iterations, cold trees, random-init hopper models");
-    println!(
-        "official latency: reference/official-latency.md (same machine kind, torch 2.13, 1 thread)"
-    );
+    let cpu = CpuId::read();
+    let reference = official_reference(&cpu);
+    println!("cpu: {}", cpu.describe());
+    match reference {
+        Some(r) => println!(
+            "official latency: docs/official-reference.md, measured on {} (torch 2.13, 1 thread)",
+            r.cpu
+        ),
+        None => println!(
+            "official latency: no reference for this CPU in docs/official-reference.md (the × official column is empty)"
+        ),
+    }
     for &width in widths {
         let model = official_model(width);
         let peak32 = matmul_peak(512, width as i64);
@@ -429,7 +528,7 @@ fn speedup_bench(
                     peak32
                 };
                 let median = percentile(&times, 0.5);
-                let ratio = official_latency(width, depth)
+                let ratio = official_latency(reference, width, depth)
                     .map(|o| format!("{:>6.1}×", o / median))
                     .unwrap_or_else(|| "-".into());
                 println!(
@@ -553,7 +652,7 @@ fn quality_bench(
         .iter()
         .map(|c| (c + 1) % manifest.model.codebook_size as u32)
         .collect();
-    let decode = |options: InferenceOptions| -> Result<lmap_models::Decoded> {
+    let decode = |options: InferenceOptions| -> Result<lmap_models::DecodedBatch> {
         let m = InferenceModel::with_options(Checkpoint::load(dir, Device::Cpu)?, options);
         Ok(m.decode(&flat, &codes, Some(&outcomes))?)
     };
