@@ -106,6 +106,12 @@ pub struct PlannerConfig {
     pub warm_trees: bool,
     /// Re-rooting tolerance: RMS distance sqrt(mean_i (s_i − ŝ_i)²) in normalized state units.
     pub reroot_tolerance: f32,
+    /// β of the support penalty: a code's value at a state is lowered by β times the decoder's
+    /// reconstruction error of that state, mean_i (ŝ0_i − s_i)² in normalized units (the official
+    /// code's out-of-distribution term, which it multiplies by zero). States the data covers
+    /// reconstruct well and keep their value; the search stops trusting the returns the decoder
+    /// predicts where it has not been trained. 0 turns it off.
+    pub support_penalty: f32,
 }
 
 impl Default for PlannerConfig {
@@ -133,6 +139,7 @@ impl Default for PlannerConfig {
             max_nodes: 200_000,
             warm_trees: true,
             reroot_tolerance: 0.05,
+            support_penalty: 0.0,
         }
     }
 }
@@ -212,6 +219,9 @@ impl PlannerConfig {
         }
         if !(self.reroot_tolerance.is_finite() && self.reroot_tolerance >= 0.0) {
             return Err(bad("reroot_tolerance", "must be finite and >= 0"));
+        }
+        if !(self.support_penalty.is_finite() && self.support_penalty >= 0.0) {
+            return Err(bad("support_penalty", "must be finite and >= 0"));
         }
         let min_nodes = 1 + self.root_candidates.max(self.codes_per_state) + self.depth + 1;
         if self.max_nodes < min_nodes {

@@ -8,8 +8,6 @@
 use std::collections::HashSet;
 use std::time::{Duration, Instant};
 
-use rand_chacha::ChaCha8Rng;
-
 use super::walk::Walk;
 use super::{Await, Flow, Step};
 use crate::error::PlannerError;
@@ -143,12 +141,11 @@ impl ExpansionBatch {
     pub(super) fn deliver(
         &mut self,
         resp: ModelResponse,
-        rng: &mut ChaCha8Rng,
-        spec: &ModelSpec,
-        states: &mut StateStore,
-        tables: &mut TableStore,
-        disc: f64,
+        w: &mut Walk<'_>,
     ) -> Result<Option<ModelRequest>, PlannerError> {
+        let disc = w.disc();
+        let penalty = w.config.support_penalty as f64;
+        let (rng, spec, states, tables) = (&mut *w.rng, w.spec, &mut *w.states, &mut *w.tables);
         let k = spec.codebook_size;
         let n_out = tables.n_out;
         match self.stage {
@@ -183,14 +180,15 @@ impl ExpansionBatch {
             BatchStage::Decode => {
                 let n = self.codes.len() * n_out;
                 let d = expect_decoded(resp, spec, n, true, "decode")?;
-                self.store(&d, spec, states, tables, disc);
+                self.store(&d, spec, states, tables, disc, penalty);
                 return Ok(None);
             }
         }
         Ok(Some(self.request(states, n_out)))
     }
 
-    /// One table per state from the decoded rows, its kept codes the top ones by q.
+    /// One table per state from the decoded rows, its kept codes the top ones by q (with
+    /// outcome discount `disc`, less `penalty` times the state's reconstruction error).
     fn store(
         &self,
         d: &DecodedBatch,
@@ -198,6 +196,7 @@ impl ExpansionBatch {
         states: &mut StateStore,
         tables: &mut TableStore,
         disc: f64,
+        penalty: f64,
     ) {
         let n_out = tables.n_out;
         let o = spec.obs_dim;
@@ -214,11 +213,13 @@ impl ExpansionBatch {
                         (self.outcomes[row], d.r1[row], next, d.p_term[row])
                     })
                     .collect();
+                // Token 0 depends on (s, z) only: take the first outcome's row.
+                let recon = reconstruction_error(&d.s0[base * o..(base + 1) * o], states.get(s));
                 entries.push(NewEntry {
                     code: self.codes[r],
                     prior: self.priors[r],
-                    // Token 0 depends on (s, z) only: take the first outcome's row.
                     r0: d.r0[base],
+                    recon,
                     macro0: &d.macro0[base * mw..(base + 1) * mw],
                     outcomes,
                 });
@@ -229,7 +230,12 @@ impl ExpansionBatch {
                 .iter()
                 .map(|e| {
                     let s1: f64 = e.outcomes.iter().map(|x| x.1 as f64).sum();
-                    (e.r0 as f64 + disc * s1) / (n_out as f64 + 1.0)
+                    let q = (e.r0 as f64 + disc * s1) / (n_out as f64 + 1.0);
+                    if penalty > 0.0 {
+                        q - penalty * e.recon as f64
+                    } else {
+                        q
+                    }
                 })
                 .collect();
             let mut order: Vec<usize> = (0..entries.len()).collect();
@@ -245,6 +251,16 @@ impl ExpansionBatch {
             tables.insert(s, &entries, &kept);
         }
     }
+}
+
+/// mean_i (ŝ0_i − s_i)²: how badly the decoder reconstructs the state it was conditioned on.
+fn reconstruction_error(s0: &[f32], s: &[f32]) -> f32 {
+    let sum: f64 = s0
+        .iter()
+        .zip(s)
+        .map(|(a, b)| ((a - b) as f64).powi(2))
+        .sum();
+    (sum / s.len().max(1) as f64) as f32
 }
 
 /// Distinct next states of the kept codes of the (cached) states of `frontier`, in order.
@@ -337,10 +353,7 @@ impl Walk<'_> {
         mut lb: LevelBatch,
         resp: ModelResponse,
     ) -> Result<Flow, PlannerError> {
-        let disc = self.disc();
-        let next = lb
-            .batch
-            .deliver(resp, self.rng, self.spec, self.states, self.tables, disc)?;
+        let next = lb.batch.deliver(resp, self)?;
         if let Some(req) = next {
             return Ok(Flow::Wait(Await::Level(lb), req));
         }

@@ -75,6 +75,8 @@ pub(super) enum Stage<S, A> {
     Wait(A, Instant),
 }
 
+// One phase per episode, moved once per poll: boxing the tree variant would buy nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Default)]
 pub(super) enum Phase {
     #[default]

@@ -56,6 +56,9 @@ pub(super) struct Leaves {
 /// The widenings of a round: (job index, chance node), in job order.
 type Widenings = Vec<(usize, u32)>;
 
+/// The round's paths with the decision node each backs up (None: dropped after a collision).
+type Ready = Vec<(Vec<u32>, Option<u32>)>;
+
 impl Round {
     /// The virtual-loss paths of the selections in flight.
     pub(super) fn paths(&self) -> impl Iterator<Item = &[u32]> {
@@ -267,8 +270,7 @@ impl Walk<'_> {
         mut batch: ExpansionBatch,
         resp: ModelResponse,
     ) -> Result<Flow, PlannerError> {
-        let disc = self.disc();
-        let next = batch.deliver(resp, self.rng, self.spec, self.states, self.tables, disc)?;
+        let next = batch.deliver(resp, self)?;
         if let Some(req) = next {
             return Ok(Flow::Wait(Await::Expand(leaves, batch), req));
         }
@@ -283,7 +285,7 @@ impl Walk<'_> {
         &mut self,
         leaves: Leaves,
         fresh: &HashSet<StateId>,
-    ) -> Result<Vec<(Vec<u32>, Option<u32>)>, PlannerError> {
+    ) -> Result<Ready, PlannerError> {
         let mut ready = Vec::with_capacity(leaves.jobs.len());
         for (path, leaf) in leaves.jobs {
             let d = match leaf {
@@ -312,7 +314,7 @@ impl Walk<'_> {
     }
 
     /// Backs every leaf up, then the next round.
-    fn finish_round(&mut self, ready: Vec<(Vec<u32>, Option<u32>)>) -> Flow {
+    fn finish_round(&mut self, ready: Ready) -> Flow {
         for (path, d) in ready {
             let Some(d) = d else {
                 continue; // dropped after a collision

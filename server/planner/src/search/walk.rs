@@ -89,11 +89,12 @@ impl Walk<'_> {
         } else {
             disc
         };
+        let penalty = self.config.support_penalty as f64;
         let children: Vec<(EntryId, f64)> = self
             .tables
             .kept_of(table)
             .iter()
-            .map(|&e| (e, self.tables.q(e, g)))
+            .map(|&e| (e, self.tables.q(e, g, penalty)))
             .collect();
         let (cw, vw) = if official {
             (n1, n1 * children.len() as f64)

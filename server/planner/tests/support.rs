@@ -1,0 +1,99 @@
+//! The support penalty on a fake world whose untrained region promises a high return: the
+//! plain search follows the promise, the support-aware search stays where the model knows the
+//! answer.
+
+use lmap_planner::fake::{FakeDecode, FakeWorld, WorldEvaluator};
+use lmap_planner::{decide, EpisodeSearch, ManualClock, ModelSpec, PlannerConfig};
+
+const SPEC: ModelSpec = ModelSpec {
+    obs_dim: 1,
+    act_dim: 1,
+    macro_len: 3,
+    codebook_size: 2,
+};
+
+/// Root state 0 lies in the data. Code 0 stays at 0 and earns 0.2 per macro; code 1 leads to
+/// state 2, outside the data, where the decoder (wrongly) promises 1.0 per macro forever. The
+/// decoder reconstructs in-data states exactly and state 2 with an error of 1.0 per dimension,
+/// as a decoder does far from its training data.
+struct UntrainedRegion;
+
+impl FakeWorld for UntrainedRegion {
+    fn spec(&self) -> ModelSpec {
+        SPEC
+    }
+    fn code_probs(&self, _s: &[f32]) -> Vec<f32> {
+        vec![0.5, 0.5]
+    }
+    fn outcome_probs(&self, _s: &[f32], _z: u32) -> Vec<f32> {
+        vec![1.0, 0.0]
+    }
+    fn decode(&self, s: &[f32], z: u32, _zp: Option<u32>) -> FakeDecode {
+        let outside = s[0] > 1.0;
+        let (r0, next, r1) = match (outside, z) {
+            (true, _) => (1.0, 2.0, 1.0),
+            (false, 0) => (0.2, 0.0, 0.2),
+            (false, _) => (0.0, 2.0, 1.0),
+        };
+        FakeDecode {
+            r0,
+            s0: vec![if outside { s[0] - 1.0 } else { s[0] }],
+            macro0: vec![z as f32; 3],
+            r1,
+            s1: vec![next],
+            p_term: 0.0,
+        }
+    }
+}
+
+fn first_action(support_penalty: f32) -> (f32, f32) {
+    let config = PlannerConfig {
+        root_candidates: 2,
+        root_keep_ratio: 1.0,
+        codes_per_state: 2,
+        keep_ratio: 1.0,
+        outcome_samples: 2,
+        depth: 3,
+        iterations: 50,
+        support_penalty,
+        ..PlannerConfig::default()
+    };
+    let mut ev = WorldEvaluator::new(UntrainedRegion);
+    let mut s = EpisodeSearch::with_clock(SPEC, config, 0, Box::new(ManualClock::new())).unwrap();
+    let d = decide(&mut ev, &mut s, &[0.0], None, None, 0).unwrap();
+    (d.action[0], d.expected_return)
+}
+
+#[test]
+fn the_plain_search_follows_the_untrained_regions_promise() {
+    let (action, q) = first_action(0.0);
+    assert_eq!(action, 1.0, "code 1 leads into the untrained region");
+    assert!(q > 0.5, "the promised return is believed: {q}");
+}
+
+#[test]
+fn the_support_aware_search_stays_where_the_model_knows_the_answer() {
+    let (action, q) = first_action(1.0);
+    assert_eq!(action, 0.0, "code 0 stays in the data");
+    assert!(q < 0.5, "{q}");
+}
+
+#[test]
+fn a_negative_or_non_finite_penalty_is_refused_by_name() {
+    for bad in [-0.1, f32::NAN, f32::INFINITY] {
+        let config = PlannerConfig {
+            support_penalty: bad,
+            ..PlannerConfig::default()
+        };
+        let e = EpisodeSearch::new(
+            ModelSpec {
+                codebook_size: 16,
+                ..SPEC
+            },
+            config,
+            0,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("support_penalty"), "{e}");
+    }
+}
