@@ -11,8 +11,8 @@ same 16 episodes twice: through the CLI on both replicas (``python -m lmap_clien
 - the two-replica table has the single-server table's shape: same columns, same episodes, seeds, lengths
   and decision counts.
 
-The environment is a 4-d point mass defined here (obs 4, act 2, 5 steps), registered with gymnasium as
-``test_deploy_scaleout:LmapTestPointMass-v0`` so that the farm's spawned workers import it by name.
+The environment is the 4-d point mass of test_deploy_support (obs 4, act 2, 5 steps), registered with
+gymnasium as ``test_deploy_support:LmapTestPointMass-v0`` so that the farm's spawned workers import it by name.
 """
 
 from __future__ import annotations
@@ -23,45 +23,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-import gymnasium as gym
-import numpy as np
 import pytest
 
 from lmap_client.farm import CSV_COLUMNS, FarmConfig, evaluate
 from lmap_client.routing import HashRing
-from test_deploy_support import ROOT, Server, make_checkpoint, metric_sum
+from test_deploy_support import POINTMASS_ENV_ID, ROOT, Server, make_checkpoint, metric_sum
 
-ENV_ID = "test_deploy_scaleout:LmapTestPointMass-v0"
+ENV_ID = POINTMASS_ENV_ID
 EPISODES = 16
-HORIZON = 5
-
-
-class PointMassEnv(gym.Env):
-    """x, y, vx, vy; the action is an acceleration in [-1, 1]^2; reward -|position|; HORIZON steps."""
-
-    def __init__(self):
-        self.observation_space = gym.spaces.Box(-10.0, 10.0, shape=(4,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self.state = np.zeros(4)
-        self.t = 0
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.state = self.np_random.uniform(-1.0, 1.0, size=4)
-        self.t = 0
-        return self.state.astype(np.float32), {}
-
-    def step(self, action):
-        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        self.state[2:] = 0.9 * self.state[2:] + 0.1 * a
-        self.state[:2] += 0.1 * self.state[2:]
-        self.t += 1
-        return (self.state.astype(np.float32), -float(np.linalg.norm(self.state[:2])), False,
-                self.t >= HORIZON, {})
-
-
-if "LmapTestPointMass-v0" not in gym.registry:
-    gym.register("LmapTestPointMass-v0", entry_point=f"{__name__}:PointMassEnv")
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,11 @@
-"""Shared helpers of the deployment tests (tests/test_deploy_*.py), plus tests of docker/healthcheck.py.
+"""Shared helpers of the end-to-end tests (tests/test_*.py), plus tests of docker/healthcheck.py.
 
 The helpers start the real binaries: ``lmap-train`` makes a tiny synthetic point-mass checkpoint (obs 4,
 act 2) and ``lmap-server`` serves it on free loopback ports. Binaries: ``LMAP_SERVER_BIN`` /
-``LMAP_TRAIN_BIN``, else ``target/debug`` (built when missing), as in tests/test_server_e2e.py.
-Every process started here is stopped by the fixture that started it.
+``LMAP_TRAIN_BIN``, else ``target/debug`` (built when missing). ``PointMassEnv`` is a gymnasium environment
+of the checkpoint's sizes (registered as ``POINTMASS_ENV_ID``, importable by the farm's spawned workers), so
+that the evaluation farm can drive episodes against that server. Every process started here is stopped by the
+fixture that started it.
 """
 
 from __future__ import annotations
@@ -20,11 +22,45 @@ import urllib.request
 from pathlib import Path
 
 import grpc
+import gymnasium as gym
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
 sys.path.insert(0, str(ROOT / "client-py"))
+
+
+POINTMASS_ENV_ID = "test_deploy_support:LmapTestPointMass-v0"
+POINTMASS_HORIZON = 5
+
+
+class PointMassEnv(gym.Env):
+    """x, y, vx, vy; the action is an acceleration in [-1, 1]^2; reward -|position|; POINTMASS_HORIZON steps."""
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-10.0, 10.0, shape=(4,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.state = np.zeros(4)
+        self.t = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = self.np_random.uniform(-1.0, 1.0, size=4)
+        self.t = 0
+        return self.state.astype(np.float32), {}
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self.state[2:] = 0.9 * self.state[2:] + 0.1 * a
+        self.state[:2] += 0.1 * self.state[2:]
+        self.t += 1
+        return (self.state.astype(np.float32), -float(np.linalg.norm(self.state[:2])), False,
+                self.t >= POINTMASS_HORIZON, {})
+
+
+if "LmapTestPointMass-v0" not in gym.registry:
+    gym.register("LmapTestPointMass-v0", entry_point=f"{__name__}:PointMassEnv")
 
 
 def load_healthcheck():

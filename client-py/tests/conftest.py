@@ -43,7 +43,7 @@ def hopper_actor() -> ActorPolicy:
 
 @pytest.fixture
 def fixture_servers():
-    """Factory of in-process fixture planner servers (tests/planner_fixture.py), stopped after the test."""
+    """Factory of in-process fake planner servers (planner_fixture.py: injected failures), stopped after the test."""
     from planner_fixture import FixtureServer
 
     started = []
@@ -60,5 +60,5 @@ def fixture_servers():
 
 @pytest.fixture
 def fixture_server(fixture_servers):
-    """One in-process fixture planner server (obs_dim 3, act_dim 1, macro_len 3: the currency env's sizes)."""
+    """One in-process fake planner server (obs_dim 3, act_dim 1, macro_len 3: the currency env's sizes)."""
     return fixture_servers(1)[0]

@@ -1,22 +1,23 @@
-"""TEST FIXTURE, not shipped: an in-process Python implementation of the lmap.v1.Planner service.
+"""TEST FIXTURE, not shipped: a fake lmap.v1.Planner service in Python, for failures injected on demand.
 
-It stands in for the Rust server (which does not exist yet) in the client and farm tests. It follows the wire
-contract of proto/lmap/v1/planner.proto — statuses with ``lmap-error-field`` / ``lmap-error-reason`` trailers,
-NOT_FOUND reasons unknown/ended, FAILED_PRECONDITION busy — but does no planning: the macro action of decision
-d of an episode with seed s is a deterministic function of (s, d, observation), so tests can check the client's
-numpy conversion exactly (``expected_macro``).
+The client and farm are tested against the real lmap-server (tests/test_client_e2e.py, tests/test_farm_e2e.py)
+wherever it can show the behaviour. This fake is kept only for the client logic that a real server cannot be
+made to provoke: an arbitrary gRPC status code on any call (``fail_next``), a call that ran but whose answer was
+lost (``lose_answer``), and counting exactly how often each RPC was attempted (``calls``) so that retries and
+their absence can be checked. It follows the wire contract of proto/lmap/v1/planner.proto (statuses with
+``lmap-error-field`` / ``lmap-error-reason`` trailers, NOT_FOUND reasons unknown/ended) but does no planning:
+the macro action of decision d of an episode with seed s is a deterministic function of (s, d, observation)
+(``expected_macro``).
 
 Test hooks: ``fail_next[method]`` (a list of (code, message, field, reason) popped one per call),
 ``lose_answer[method]`` (run the call, then answer UNAVAILABLE, as when a response is lost), ``calls`` (a Counter
-of RPCs), ``metadata`` (the invocation metadata of every call), ``act_delay_s``,
-``require_token``.
+of RPCs), ``episodes`` (the open episodes, by id).
 """
 
 from __future__ import annotations
 
 import re
 import threading
-import time
 from collections import Counter
 from concurrent import futures
 
@@ -50,33 +51,25 @@ def expected_macro(seed: int, decision: int, obs: np.ndarray, macro_len: int, ac
 
 
 class FixturePlannerServicer(pb_grpc.PlannerServicer):
-    def __init__(self, obs_dim: int = 3, act_dim: int = 1, macro_len: int = 3, env_id: str = "lmap/CurrencyExchange-v0",
-                 name: str = "fixture", require_token: str | None = None):
+    def __init__(self, obs_dim: int = 3, act_dim: int = 1, macro_len: int = 3,
+                 env_id: str = "lmap/CurrencyExchange-v0", name: str = "fixture"):
         self.obs_dim, self.act_dim, self.macro_len, self.env_id, self.name = obs_dim, act_dim, macro_len, env_id, name
-        self.require_token = require_token
         self.episodes: dict[str, dict] = {}
         self.ended: set[str] = set()
         self.lock = threading.Lock()
         self.calls: Counter[str] = Counter()
-        self.metadata: list[dict[str, str]] = []
         self.fail_next: dict[str, list[tuple]] = {}
         self.lose_answer: Counter[str] = Counter()  # run the call, then answer UNAVAILABLE (a lost response)
-        self.act_delay_s = 0.0
         self._seed_counter = 1000
 
     # ---- plumbing
-    def _enter(self, method: str, context) -> None:
-        md = dict(context.invocation_metadata() if context is not None else ())
+    def _enter(self, method: str) -> None:
         with self.lock:
             self.calls[method] += 1
-            self.metadata.append(md)
             queued = self.fail_next.get(method)
             failure = queued.pop(0) if queued else None
         if failure is not None:
             raise Abort(*failure)
-        if self.require_token is not None and md.get("authorization") != f"Bearer {self.require_token}":
-            raise Abort(grpc.StatusCode.UNAUTHENTICATED, "authorization: missing or wrong bearer token",
-                        "authorization")
 
     @staticmethod
     def _abort(context, a: Abort):
@@ -90,7 +83,7 @@ class FixturePlannerServicer(pb_grpc.PlannerServicer):
 
     def _unary(self, method, handler, request, context):
         try:
-            self._enter(method, context)
+            self._enter(method)
             out = handler(request)
             with self.lock:
                 lose = self.lose_answer[method] > 0
@@ -129,8 +122,7 @@ class FixturePlannerServicer(pb_grpc.PlannerServicer):
                 raise Abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "episode_id: too many open sessions", "episode_id")
             seed = req.seed if req.HasField("seed") else self._seed_counter
             budget = req.default_budget_ms if req.HasField("default_budget_ms") else LIMITS["default_budget_ms"]
-            self.episodes[eid] = {"seed": seed, "settings": settings, "decisions": 0, "busy": False, "budget": budget,
-                                  "acts": []}
+            self.episodes[eid] = {"seed": seed, "settings": settings, "decisions": 0, "busy": False, "budget": budget}
             self.ended.discard(eid)
         return pb.StartEpisodeResponse(episode_id=eid, seed=seed, default_budget_ms=budget, settings=settings)
 
@@ -159,14 +151,9 @@ class FixturePlannerServicer(pb_grpc.PlannerServicer):
                             "episode_id", "busy")
             ep["busy"] = True
         try:
-            if self.act_delay_s:
-                time.sleep(self.act_delay_s)
             with self.lock:
                 ep["decisions"] += 1
                 d = ep["decisions"]
-                ep["acts"].append({"budget_ms": req.budget_ms if req.HasField("budget_ms") else None,
-                                   "execute_actions": req.execute_actions if req.HasField("execute_actions") else None,
-                                   "max_iterations": req.max_iterations if req.HasField("max_iterations") else None})
             macro = expected_macro(ep["seed"], d, obs, self.macro_len, self.act_dim)
             iters = req.max_iterations if req.HasField("max_iterations") else ep["settings"].iterations
             stats = pb.SearchStats(iterations=iters, nodes=iters * 2, model_calls=iters, max_batch=4, mean_batch=2.5,
@@ -200,7 +187,7 @@ class FixturePlannerServicer(pb_grpc.PlannerServicer):
 
     def ActStream(self, request_iterator, context):
         try:
-            self._enter("ActStream", context)
+            self._enter("ActStream")
         except Abort as a:
             self._abort(context, a)
         handlers = {"start": (self._start, "started"), "act": (self._act, "action"), "end": (self._end, "ended")}

@@ -1,4 +1,9 @@
-"""The evaluation farm: worker processes, the random / actor: / lmap policies, outputs and determinism."""
+"""The evaluation farm: worker processes, the random / actor: policies, outputs and determinism.
+
+The lmap policy against real servers is tested in tests/test_farm_e2e.py; here it meets the fake server of
+planner_fixture.py only where a failure is injected (an Act refused with RESOURCE_EXHAUSTED), and fakes of
+an episode whose Acts time out.
+"""
 
 from __future__ import annotations
 
@@ -21,8 +26,6 @@ from lmap_client.farm import (
     planner_seed,
     write_outputs,
 )
-from lmap_client.routing import HashRing
-from planner_fixture import expected_macro
 
 ENV = "lmap/CurrencyExchange-v0"
 
@@ -123,50 +126,6 @@ def test_normalized_score_for_locomotion_and_given_refs():
     assert res.summary["normalized_score"]["mean"] == pytest.approx(np.mean([x["normalized_score"] for x in res.rows]))
     res2 = evaluate(FarmConfig(env_id=ENV, policy="random", episodes=2, ref=(0.0, 200.0)), progress=False)
     assert res2.rows[1]["normalized_score"] == pytest.approx(res2.rows[1]["return"] / 2.0)
-
-
-def _expected_lmap_return(env_seed, execute):
-    seed = planner_seed(env_seed)
-
-    def choose(obs, d):
-        return expected_macro(seed, d, np.asarray(obs, np.float32), 3, 1)[:execute]
-
-    return _replay(ENV, env_seed, choose)
-
-
-def test_lmap_policy_against_fixture_servers(fixture_servers, tmp_path):
-    servers = fixture_servers(2)
-    addrs = [s.address for s in servers]
-    cfg = FarmConfig(env_id=ENV, policy="lmap", episodes=6, workers=2, seed=7, servers=addrs, budget_ms=30,
-                     execute_actions=2, max_iterations=12, overrides={"depth": 2})
-    res = evaluate(cfg, progress=False)
-    ring = HashRing(addrs)
-    for r in res.rows:
-        assert not r["error"], r["error"]
-        assert r["replica"] in addrs and r["replica"] == ring.node_for(r["episode_id"])
-        assert r["planner_seed"] == planner_seed(r["env_seed"])
-        assert r["iterations_mean"] == 12 and r["budget_cut_frac"] == 0.0
-        ret, n = _expected_lmap_return(r["env_seed"], 2)
-        assert r["return"] == pytest.approx(ret, rel=1e-6) and r["length"] == n
-        assert r["decisions"] == -(-n // 2)  # two actions per Act
-    for s in servers:
-        assert not s.servicer.episodes  # every episode was ended
-    assert sum(s.servicer.calls["StartEpisode"] for s in servers) == 6
-    assert sum(s.servicer.calls["Act"] for s in servers) == sum(r["decisions"] for r in res.rows)
-    summ = res.summary
-    assert summ["iterations_per_decision"]["mean"] == 12
-    assert sum(summ["episodes_per_replica"].values()) == 6
-    assert set(res.model_info) == set(addrs) and res.model_info[addrs[0]]["obs_dim"] == 3
-    write_outputs(res, tmp_path)
-    with open(tmp_path / "episodes.csv") as f:
-        assert {row["replica"] for row in csv.DictReader(f)} <= set(addrs)
-
-    # the stream path and a single in-process worker give the same episodes
-    cfg1 = FarmConfig(env_id=ENV, policy="lmap", episodes=6, workers=1, seed=7, servers=addrs, budget_ms=30,
-                      execute_actions=2, max_iterations=12, overrides={"depth": 2}, stream=True)
-    res1 = evaluate(cfg1, progress=False)
-    assert [r["return"] for r in res1.rows] == [r["return"] for r in res.rows]
-    assert sum(s.servicer.calls["ActStream"] for s in servers) == 2  # one stream per replica in the worker
 
 
 def test_failed_episodes_are_recorded_and_exit_nonzero(fixture_server, tmp_path, capsys):
