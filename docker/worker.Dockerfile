@@ -16,8 +16,7 @@ RUN apt-get update \
 ENV VIRTUAL_ENV=/opt/venv PATH=/opt/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
     PYTHONDONTWRITEBYTECODE=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN python3 -m venv /opt/venv
-# The package's build hook generates the gRPC stubs from ../proto, so both go in side by side.
-COPY proto /src/proto
+# The package ships its generated gRPC stubs (lmap_client/proto), so the .proto is not needed here.
 COPY client-py /src/client-py
 RUN pip install /src/client-py grpcio-health-checking==1.86.0 \
  && rm -rf /src/client-py/build
