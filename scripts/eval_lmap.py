@@ -34,6 +34,8 @@ def main() -> None:
     parser.add_argument("--budget-ms", type=int, default=100)
     parser.add_argument("--precision", default="bf16")
     parser.add_argument("--server-bin", default=str(ROOT / "target/release/lmap-server"))
+    parser.add_argument("--planner", action="append", default=[], metavar="KEY=VALUE",
+                        help="a server-wide planner default (lmap-server --planner), e.g. support_penalty=1")
     args = parser.parse_args()
     rows = args.rows.split(",")
     unknown = [r for r in rows if r not in ROWS]
@@ -48,7 +50,7 @@ def main() -> None:
     log = args.out / "server.log"
     address = f"127.0.0.1:{free_port()}"
     cmd = [args.server_bin, "--checkpoint", str(args.checkpoint), "--listen", address, "--no-metrics",
-           "--precision", args.precision]
+           "--precision", args.precision, *(f"--planner={kv}" for kv in args.planner)]
     with open(log, "w") as out:
         server = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, "RUST_BACKTRACE": "0"})
     try:
