@@ -33,13 +33,19 @@
 //! | `lmap_sessions_max` | gauge | | the open-episode limit (`--max-sessions`) |
 //! | `lmap_tree_nodes_max` | gauge | | the node limit of all trees (`--global-max-nodes`) |
 
+use std::convert::Infallible;
+use std::future::Future;
 use std::net::SocketAddr;
 use std::sync::OnceLock;
 use std::time::Duration;
 
+use http_body_util::Full;
+use hyper::body::{Bytes, Incoming};
+use hyper::header::{HeaderValue, CONTENT_TYPE};
+use hyper::{Method, Request, Response, StatusCode};
+use hyper_util::rt::{TokioIo, TokioTimer};
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::net::TcpListener;
+use tokio::net::{TcpListener, TcpStream};
 
 pub const REQUESTS: &str = "lmap_requests_total";
 pub const REQUEST_SECONDS: &str = "lmap_request_duration_seconds";
@@ -166,52 +172,213 @@ fn describe() {
     }
 }
 
-/// Serves `GET /metrics` (Prometheus text) on `listener` until the task is dropped; also runs
-/// the recorder's upkeep.
+/// Serves `GET /metrics` (Prometheus text; any other path or method is 404) over HTTP/1.1 on
+/// `listener` until the task is dropped; also runs the recorder's upkeep. A failing accept
+/// (out of file descriptors, say) is retried with a growing pause and logged once per streak.
 pub async fn serve_metrics(listener: TcpListener, handle: PrometheusHandle) {
-    let upkeep = handle.clone();
-    tokio::spawn(async move {
-        let mut t = tokio::time::interval(Duration::from_secs(5));
-        loop {
-            t.tick().await;
-            upkeep.run_upkeep();
-        }
-    });
-    loop {
-        let Ok((mut sock, _)) = listener.accept().await else {
-            continue;
-        };
+    let upkeep = {
         let handle = handle.clone();
-        tokio::spawn(async move {
-            let mut buf = vec![0u8; 4096];
-            let n = match tokio::time::timeout(Duration::from_secs(5), sock.read(&mut buf)).await {
-                Ok(Ok(n)) => n,
-                _ => return,
-            };
-            let head = String::from_utf8_lossy(&buf[..n]);
-            let path = head.split_whitespace().nth(1).unwrap_or("");
-            let (status, ctype, body) = if head.starts_with("GET ")
-                && (path == "/metrics" || path.starts_with("/metrics?"))
-            {
-                ("200 OK", "text/plain; version=0.0.4", handle.render())
-            } else {
-                (
-                    "404 Not Found",
-                    "text/plain",
-                    "not found: try /metrics\n".to_string(),
-                )
-            };
-            let resp = format!(
-                "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-                body.len()
-            );
-            let _ = sock.write_all(resp.as_bytes()).await;
-            let _ = sock.shutdown().await;
-        });
-    }
+        AbortOnDrop(tokio::spawn(async move {
+            let mut t = tokio::time::interval(Duration::from_secs(5));
+            loop {
+                t.tick().await;
+                handle.run_upkeep();
+            }
+        }))
+    };
+    accept_loop(
+        || async { Some(listener.accept().await.map(|(sock, _)| sock)) },
+        tokio::time::sleep,
+        |sock| serve_connection(sock, handle.clone()),
+    )
+    .await;
+    drop(upkeep);
 }
 
 /// Binds the metrics listener (port 0 picks a free port).
 pub async fn bind(addr: SocketAddr) -> std::io::Result<TcpListener> {
     TcpListener::bind(addr).await
+}
+
+/// Aborts its task when dropped (the upkeep ends with the listener).
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+/// Accepts until `accept` yields None; after a failed accept, pauses for the next delay of a
+/// [`Backoff`] before trying again, so that a persistent error cannot spin.
+async fn accept_loop<S, A, AF, P, PF>(mut accept: A, mut pause: P, mut serve: impl FnMut(S))
+where
+    A: FnMut() -> AF,
+    AF: Future<Output = Option<std::io::Result<S>>>,
+    P: FnMut(Duration) -> PF,
+    PF: Future<Output = ()>,
+{
+    let mut backoff = Backoff::default();
+    while let Some(r) = accept().await {
+        match r {
+            Ok(sock) => {
+                if backoff.succeeded() {
+                    tracing::info!("metrics listener: accepting again");
+                }
+                serve(sock);
+            }
+            Err(e) => {
+                let (delay, first) = backoff.failed();
+                if first {
+                    tracing::warn!(
+                        error = %e,
+                        "metrics listener: accept failed; retrying with backoff (logged once until it recovers)"
+                    );
+                }
+                pause(delay).await;
+            }
+        }
+    }
+}
+
+/// Pause after the n-th consecutive failure: 5 ms, doubling, at most 1 s.
+#[derive(Debug, Default)]
+struct Backoff {
+    failures: u32,
+}
+
+impl Backoff {
+    const FIRST: Duration = Duration::from_millis(5);
+    const MAX: Duration = Duration::from_secs(1);
+
+    /// Records a failure: the pause before the next try, and whether it starts a streak.
+    fn failed(&mut self) -> (Duration, bool) {
+        let delay = Self::FIRST
+            .saturating_mul(1u32 << self.failures.min(16))
+            .min(Self::MAX);
+        self.failures = self.failures.saturating_add(1);
+        (delay, self.failures == 1)
+    }
+
+    /// Records a success; true if it ends a streak of failures.
+    fn succeeded(&mut self) -> bool {
+        std::mem::take(&mut self.failures) > 0
+    }
+}
+
+/// One HTTP/1.1 connection (keep-alive; headers within 5 s).
+fn serve_connection(sock: TcpStream, handle: PrometheusHandle) {
+    tokio::spawn(async move {
+        let service = hyper::service::service_fn(move |req| {
+            let handle = handle.clone();
+            async move { Ok::<_, Infallible>(respond(&req, &handle)) }
+        });
+        let r = hyper::server::conn::http1::Builder::new()
+            .timer(TokioTimer::new())
+            .header_read_timeout(Duration::from_secs(5))
+            .serve_connection(TokioIo::new(sock), service)
+            .await;
+        if let Err(e) = r {
+            tracing::debug!(error = %e, "metrics connection");
+        }
+    });
+}
+
+fn respond(req: &Request<Incoming>, handle: &PrometheusHandle) -> Response<Full<Bytes>> {
+    let (status, ctype, body) = if req.method() == Method::GET && req.uri().path() == "/metrics" {
+        (StatusCode::OK, "text/plain; version=0.0.4", handle.render())
+    } else {
+        (
+            StatusCode::NOT_FOUND,
+            "text/plain",
+            "not found: try /metrics\n".to_string(),
+        )
+    };
+    let mut resp = Response::new(Full::new(Bytes::from(body)));
+    *resp.status_mut() = status;
+    resp.headers_mut()
+        .insert(CONTENT_TYPE, HeaderValue::from_static(ctype));
+    resp
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::VecDeque;
+    use std::io::{Error, ErrorKind};
+
+    #[test]
+    fn the_pause_doubles_to_a_cap_and_a_success_resets_it() {
+        let mut b = Backoff::default();
+        let ms = |d: Duration| d.as_millis();
+        let first: Vec<(u128, bool)> = (0..10)
+            .map(|_| b.failed())
+            .map(|(d, f)| (ms(d), f))
+            .collect();
+        assert_eq!(
+            first,
+            vec![
+                (5, true),
+                (10, false),
+                (20, false),
+                (40, false),
+                (80, false),
+                (160, false),
+                (320, false),
+                (640, false),
+                (1000, false),
+                (1000, false)
+            ]
+        );
+        assert!(b.succeeded());
+        assert!(!b.succeeded());
+        assert_eq!(b.failed(), (Backoff::FIRST, true));
+    }
+
+    #[tokio::test]
+    async fn a_failing_accept_pauses_before_every_retry() {
+        let fail = || Err(Error::new(ErrorKind::Other, "too many open files"));
+        let mut script: VecDeque<std::io::Result<u32>> =
+            VecDeque::from([fail(), fail(), fail(), Ok(1), fail(), Ok(2), Ok(3)]);
+        let (mut pauses, mut served) = (Vec::new(), Vec::new());
+        accept_loop(
+            || std::future::ready(script.pop_front()),
+            |d| {
+                pauses.push(d.as_millis());
+                std::future::ready(())
+            },
+            |s| served.push(s),
+        )
+        .await;
+        assert_eq!(pauses, vec![5, 10, 20, 5]);
+        assert_eq!(served, vec![1, 2, 3]);
+    }
+
+    async fn get(addr: SocketAddr, path: &str) -> String {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let mut sock = TcpStream::connect(addr).await.unwrap();
+        let req = format!("GET {path} HTTP/1.1\r\nHost: test\r\nConnection: close\r\n\r\n");
+        sock.write_all(req.as_bytes()).await.unwrap();
+        let mut out = String::new();
+        sock.read_to_string(&mut out).await.unwrap();
+        out
+    }
+
+    #[tokio::test]
+    async fn metrics_are_served_over_http_and_other_paths_are_not_found() {
+        let handle = install().expect("the recorder");
+        let listener = bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let server = tokio::spawn(serve_metrics(listener, handle));
+        let page = get(addr, "/metrics?x=1").await;
+        assert!(page.starts_with("HTTP/1.1 200 OK\r\n"), "{page}");
+        assert!(
+            page.contains("content-type: text/plain; version=0.0.4\r\n"),
+            "{page}"
+        );
+        assert!(page.contains("lmap_executor_restarts_total 0"), "{page}");
+        let page = get(addr, "/").await;
+        assert!(page.starts_with("HTTP/1.1 404 Not Found\r\n"), "{page}");
+        server.abort();
+    }
 }
