@@ -194,7 +194,7 @@ pub struct ServerConfig {
 impl ServerConfig {
     /// The paper's planner (M=16, N=4, B=4, λ=μ=0.5, D=3, 100 iterations) with budget-aware
     /// expansion: pre-construct two levels, let 32-leaf rounds of the search expand the rest.
-    /// Measured against full pre-construction on the default model (issue #7, docs/performance.md):
+    /// Measured against full pre-construction on the default model (docs/performance.md):
     /// the same decision quality at a third of the model work. `prebuild_depth = 0` restores
     /// full pre-construction; `compat = official` always uses it.
     pub fn default_planner() -> PlannerConfig {

@@ -3,10 +3,12 @@
 //! and, where there is one, the reason travel in the trailing metadata `lmap-error-field` and
 //! `lmap-error-reason` (see the header of `planner.proto`).
 
+use lmap_planner::PlannerError;
 use tonic::metadata::MetadataValue;
 use tonic::{Code, Status};
 
 use crate::proto;
+use crate::service::settings::wire_name;
 
 /// Trailing metadata key naming the request field at fault.
 pub const FIELD_KEY: &str = "lmap-error-field";
@@ -163,6 +165,23 @@ impl From<ServeError> for Status {
             md.insert(REASON_KEY, MetadataValue::from_static(r));
         }
         status
+    }
+}
+
+/// The one mapping of planner errors: a config field becomes the `overrides.<field>` that carries
+/// it on the wire (a config field with no wire form is the overrides as a whole, conflicting
+/// with the server's settings); an input keeps its field; anything else is a bug or a model
+/// failure (INTERNAL).
+impl From<PlannerError> for ServeError {
+    fn from(e: PlannerError) -> ServeError {
+        match e {
+            PlannerError::Config { field, reason } => match wire_name(field) {
+                Some(wire) => ServeError::invalid(format!("overrides.{wire}"), reason),
+                None => ServeError::invalid("overrides", format!("{field}: {reason}")),
+            },
+            PlannerError::Input { field, reason } => ServeError::invalid(field, reason),
+            other => ServeError::Internal(other.to_string()),
+        }
     }
 }
 

@@ -169,6 +169,11 @@ impl Running {
         self.core.sessions.len()
     }
 
+    /// Open episodes with an Act in flight (taken from its session; queued or searching).
+    pub fn acts_in_flight(&self) -> usize {
+        self.core.sessions.in_flight()
+    }
+
     /// Nodes of all trees.
     pub fn total_nodes(&self) -> i64 {
         self.core.sessions.total_nodes()

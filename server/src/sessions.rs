@@ -9,12 +9,20 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use crate::error::{Gone, ServeError};
-use crate::executor::SearchSlot;
 use crate::metrics as m;
 use lmap_planner::{EpisodeSearch, PlannerConfig};
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Where an Act's search comes from and goes back to (the episode's session); the executor
+/// holds one per job.
+pub trait SearchSlot: Send + Sync {
+    /// Puts the search back and frees the episode for the next Act. `decided` is Some(actions
+    /// the client will execute) when a decision was delivered; returns the episode's decision
+    /// count.
+    fn put_back(&self, search: EpisodeSearch, decided: Option<usize>) -> u64;
 }
 
 /// Mutable state of one episode.
@@ -203,6 +211,15 @@ impl Sessions {
         self.len() == 0
     }
 
+    /// Open episodes with an Act in flight (their search is out of the session).
+    pub fn in_flight(&self) -> usize {
+        lock(&self.table)
+            .open
+            .values()
+            .filter(|s| s.idle_since().is_none())
+            .count()
+    }
+
     /// Nodes of all trees.
     pub fn total_nodes(&self) -> i64 {
         self.total_nodes.load(Ordering::Relaxed)
@@ -330,10 +347,5 @@ impl Sessions {
             }
         }
         evicted
-    }
-
-    /// Ids of the open episodes (for tests and shutdown logs).
-    pub fn ids(&self) -> Vec<String> {
-        lock(&self.table).open.keys().cloned().collect()
     }
 }

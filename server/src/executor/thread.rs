@@ -1,250 +1,60 @@
-//! The model executor: one dedicated OS thread (the *planner thread*) owns the evaluator (the
-//! tch model, or a fake) and also runs the tree code of every active decision.
+//! The planner thread: its supervision (build the evaluator, warm up, run the loop, rebuild
+//! after a panic) and the loop itself.
 //!
-//! ```text
-//!  gRPC handlers ──try_send(ActJob)──► bounded channel ──► planner thread
-//!       ▲                                                   │ begin_decision, poll each search
-//!       │                                                   │ until it needs the model
-//!       │                                                   │ group pending requests by kind,
-//!       │                                                   │ earliest deadline first, ≤ max rows
-//!       │                                                   │ one forward pass per group
-//!       └────────── oneshot reply (decision) ◄──────────────┘ split rows, poll again
-//! ```
-//!
-//! Each loop: take new jobs (waiting at most `max_wait_us` for more while the batch is not
-//! full), start them, drop the jobs whose caller went away (the reply channel is closed: the
-//! decision is aborted and the search goes back to its session) and cut those past their hard
-//! deadline (best decision so far, or DEADLINE_EXCEEDED when the root is not expanded yet), then
-//! run one merged forward pass per request kind and hand each search its rows. A pass holds at most
-//! `max_batch_rows` rows: a larger request is served in slices over several loops, earliest
-//! deadline first, so that one search's big pre-construction level never holds back another
-//! search's root; its rows are collected until the request is complete.
-//!
-//! The soft deadline given to the search is the hard deadline less a safety margin learned from
-//! how far recent budget-cut searches overshot their soft deadline (p95 of the last 128, plus
-//! `min_margin_ms`; at most half of the call's budget), so that a search normally answers before
-//! its hard deadline. Only searches that iterated past the root count: the root expansion is
-//! never cut, so its time says nothing about the margin.
+//! Each loop: take new jobs (waiting at most `max_wait_us` for more while the fullest kind
+//! has fewer than `max_batch_rows` rows), start them, drop the jobs whose caller went away
+//! (the decision is aborted and the search goes back to its session) and cut those past their
+//! hard deadline (best decision so far, or DEADLINE_EXCEEDED when the root is not expanded
+//! yet), then run the forward passes that [`plan_batches`] plans for the pending requests and
+//! hand each search its rows; a search whose request was served in slices gets the whole
+//! response once its last slice is in.
 //!
 //! Panics: every `poll` and every forward pass runs under `catch_unwind`; a panic fails only the
 //! requests involved (INTERNAL), and after a panic in the model the evaluator is rebuilt. If
 //! the loop itself panics, the thread rebuilds the evaluator and starts over; in-flight jobs
 //! are dropped, which puts their searches back and answers their callers INTERNAL.
 
-use std::collections::{BTreeMap, VecDeque};
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
-use std::sync::{Arc, Mutex};
+use std::sync::mpsc::{self, RecvTimeoutError};
 use std::time::{Duration, Instant};
 
-use tokio::sync::{oneshot, watch};
+use tokio::sync::watch;
 
+use lmap_planner::{Decision, Evaluator, ModelRequest, ModelResponse, ModelSpec, RequestKind};
+
+use super::batching::{fullest_kind_rows, plan_batches, Pending};
+use super::job::{panic_message, Held, Step};
+use super::margin::MarginLearner;
+use super::{ActJob, EvaluatorFactory, ExecState, Msg};
 use crate::config::ExecutorConfig;
 use crate::error::ServeError;
 use crate::metrics as m;
-use lmap_planner::{
-    Decision, EpisodeSearch, Evaluator, ModelRequest, ModelResponse, ModelSpec, PlannerError, Poll,
-    RequestKind,
-};
 
-/// Builds the evaluator on the planner thread (called again after a panic in the model).
-pub type EvaluatorFactory = Box<dyn FnMut() -> Result<Box<dyn Evaluator>, String> + Send>;
-
-/// Where a job's search comes from and goes back to (the episode's session).
-pub trait SearchSlot: Send + Sync {
-    /// Puts the search back and frees the episode for the next Act. `decided` is Some(actions
-    /// the client will execute) when a decision was delivered; returns the episode's decision
-    /// count.
-    fn put_back(&self, search: EpisodeSearch, decided: Option<usize>) -> u64;
-}
-
-/// One Act for the planner thread.
-pub struct ActJob {
-    /// The episode's session.
-    pub slot: Arc<dyn SearchSlot>,
-    /// The episode's search, taken out of the session for this call.
-    pub search: EpisodeSearch,
-    /// [obs_dim] normalized observation.
-    pub obs: Vec<f32>,
-    /// When the call arrived.
-    pub arrived: Instant,
-    /// min(budget, grpc-timeout, server maximum) after arrival.
-    pub deadline: Instant,
-    /// Iteration cap of this call.
-    pub iteration_cap: Option<u32>,
-    /// Actions of the previous macro executed since the previous decision.
-    pub executed: usize,
-    /// Actions of this decision's macro the client will execute.
-    pub execute_next: usize,
-    /// The answer.
-    pub reply: oneshot::Sender<Result<ActOutcome, ServeError>>,
-    /// The request's span.
-    pub span: tracing::Span,
-}
-
-/// What a finished Act gets back.
-#[derive(Debug, Clone)]
-pub struct ActOutcome {
-    /// The decision (raw actions).
-    pub decision: Decision,
-    /// Decisions of the episode so far, this one included.
-    pub decisions: u64,
-    /// Arrival to search start.
-    pub queue: Duration,
-    /// Search start to decision.
-    pub search: Duration,
-    /// Soft deadline (what the search was given) after arrival.
-    pub soft_budget: Duration,
-    /// Merged forward passes this search took part in, and their rows.
-    pub batches: u32,
-    /// Largest merged forward pass, rows.
-    pub max_batch_rows: u32,
-    /// Sum of the rows of the merged forward passes.
-    pub batch_rows: u64,
-    /// The hard deadline cut the search (best so far returned).
-    pub hard_cut: bool,
-}
-
-/// State of the planner thread.
-#[derive(Debug, Clone, PartialEq)]
-pub enum ExecState {
-    /// Building the evaluator or warming up.
-    Starting,
-    /// Serving.
-    Ready,
-    /// The evaluator could not be built.
-    Failed(String),
-}
-
-enum Msg {
-    Act(Box<ActJob>),
-    Shutdown,
-}
-
-/// Handle to the planner thread. Dropping it stops the thread after the queued jobs.
-pub struct Executor {
-    tx: SyncSender<Msg>,
-    state: watch::Receiver<ExecState>,
-    margin_ns: Arc<AtomicU64>,
-    thread: Mutex<Option<std::thread::JoinHandle<()>>>,
-}
-
-impl Executor {
-    /// Starts the planner thread.
-    pub fn start(factory: EvaluatorFactory, spec: ModelSpec, cfg: ExecutorConfig) -> Executor {
-        let (tx, rx) = mpsc::sync_channel(cfg.queue_capacity.max(1) as usize);
-        let (state_tx, state) = watch::channel(ExecState::Starting);
-        let margin_ns = Arc::new(AtomicU64::new(
-            (cfg.min_margin_ms.max(0.0) * 1e6) as u64 + 1_000_000,
-        ));
-        let margin = margin_ns.clone();
-        let thread = std::thread::Builder::new()
-            .name("lmap-planner".into())
-            .spawn(move || thread_main(factory, spec, cfg, rx, state_tx, margin))
-            .ok();
-        if thread.is_none() {
-            tracing::error!("could not spawn the planner thread");
-        }
-        Executor {
-            tx,
-            state,
-            margin_ns,
-            thread: Mutex::new(thread),
-        }
-    }
-
-    /// Queues an Act. On a full queue the job is handed back with RESOURCE_EXHAUSTED.
-    pub fn submit(&self, job: ActJob) -> Result<(), (Box<ActJob>, ServeError)> {
-        match self.tx.try_send(Msg::Act(Box::new(job))) {
-            Ok(()) => Ok(()),
-            Err(TrySendError::Full(Msg::Act(j))) => Err((
-                j,
-                ServeError::Exhausted {
-                    field: "request",
-                    message: "the planner queue is full".into(),
-                },
-            )),
-            Err(TrySendError::Disconnected(Msg::Act(j))) => Err((
-                j,
-                ServeError::Unavailable("the planner thread is not running".into()),
-            )),
-            // submit only ever sends Msg::Act.
-            Err(_) => Ok(()),
-        }
-    }
-
-    /// The thread's state (Starting until warm-up is done).
-    pub fn state(&self) -> watch::Receiver<ExecState> {
-        self.state.clone()
-    }
-
-    /// The current learned deadline safety margin.
-    pub fn margin(&self) -> Duration {
-        Duration::from_nanos(self.margin_ns.load(Ordering::Relaxed))
-    }
-
-    /// Stops the thread after the jobs already queued, and joins it.
-    pub fn shutdown(&self) {
-        let _ = self.tx.send(Msg::Shutdown);
-        let handle = self.thread.lock().ok().and_then(|mut g| g.take());
-        if let Some(h) = handle {
-            let _ = h.join();
-        }
-    }
-}
-
-impl Drop for Executor {
-    fn drop(&mut self) {
-        let _ = self.tx.try_send(Msg::Shutdown);
-    }
-}
-
-fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
-    if let Some(s) = p.downcast_ref::<&str>() {
-        (*s).to_string()
-    } else if let Some(s) = p.downcast_ref::<String>() {
-        s.clone()
-    } else {
-        "panic".to_string()
-    }
-}
-
-fn thread_main(
+/// The body of the planner thread.
+pub(super) fn thread_main(
     mut factory: EvaluatorFactory,
     spec: ModelSpec,
     cfg: ExecutorConfig,
     rx: mpsc::Receiver<Msg>,
     state: watch::Sender<ExecState>,
-    margin: Arc<AtomicU64>,
 ) {
     let mut first = true;
-    let mut margins = MarginLearner::new(cfg.min_margin_ms, margin);
+    let mut margins = MarginLearner::new(cfg.min_margin_ms);
     loop {
         let built = catch_unwind(AssertUnwindSafe(&mut factory));
         let mut evaluator = match built {
             Ok(Ok(e)) => e,
-            Ok(Err(e)) => {
-                fail_all(&rx, &state, e);
-                return;
-            }
+            Ok(Err(e)) => return fail_all(&rx, &state, e),
             Err(p) => {
-                fail_all(
-                    &rx,
-                    &state,
-                    format!("evaluator panicked: {}", panic_message(&*p)),
-                );
-                return;
+                let why = format!("evaluator panicked: {}", panic_message(&*p));
+                return fail_all(&rx, &state, why);
             }
         };
         if first {
             if cfg.warmup {
                 match warmup(evaluator.as_mut(), &spec, &cfg) {
                     Ok(t) => margins.seed(t),
-                    Err(e) => {
-                        fail_all(&rx, &state, format!("warm-up failed: {e}"));
-                        return;
-                    }
+                    Err(e) => return fail_all(&rx, &state, format!("warm-up failed: {e}")),
                 }
             }
             let _ = state.send(ExecState::Ready);
@@ -287,7 +97,7 @@ fn fail_all(rx: &mpsc::Receiver<Msg>, state: &watch::Sender<ExecState>, why: Str
 }
 
 /// Batch-size buckets: 1, 2, 4, ... up to `max` (and `max` itself).
-pub fn buckets(max: usize) -> Vec<usize> {
+fn buckets(max: usize) -> Vec<usize> {
     let max = max.max(1);
     let mut v = Vec::new();
     let mut b = 1;
@@ -339,175 +149,10 @@ fn warmup(
         for r in &reqs {
             ev.evaluate(r).map_err(|e| e.to_string())?;
         }
-        // Until searches report overshoots, the margin is two rounds of the largest bucket.
         round = t.elapsed();
     }
     tracing::info!(seconds = t0.elapsed().as_secs_f64(), buckets = ?buckets(max), "warm-up done");
     Ok(round)
-}
-
-/// The learned safety margin: p95 of recent overshoots past the soft deadline, plus a floor.
-struct MarginLearner {
-    floor: Duration,
-    recent: VecDeque<Duration>,
-    out: Arc<AtomicU64>,
-}
-
-impl MarginLearner {
-    fn new(min_margin_ms: f64, out: Arc<AtomicU64>) -> Self {
-        MarginLearner {
-            floor: Duration::from_secs_f64(min_margin_ms.max(0.0) / 1e3),
-            recent: VecDeque::new(),
-            out,
-        }
-    }
-
-    fn seed(&mut self, round: Duration) {
-        // Until searches report overshoots: two model rounds of the largest shape.
-        self.recent.push_back(round * 2);
-        self.publish();
-    }
-
-    fn record(&mut self, overshoot: Duration) {
-        if self.recent.len() >= 128 {
-            self.recent.pop_front();
-        }
-        self.recent.push_back(overshoot);
-        self.publish();
-    }
-
-    fn current(&self) -> Duration {
-        Duration::from_nanos(self.out.load(Ordering::Relaxed))
-    }
-
-    fn publish(&self) {
-        let mut v: Vec<Duration> = self.recent.iter().copied().collect();
-        v.sort();
-        let p95 = v
-            .get(((v.len() as f64) * 0.95) as usize)
-            .or(v.last())
-            .copied()
-            .unwrap_or_default();
-        let margin = self.floor + p95;
-        self.out.store(margin.as_nanos() as u64, Ordering::Relaxed);
-        metrics::gauge!(m::DEADLINE_MARGIN).set(margin.as_secs_f64());
-    }
-}
-
-/// A job plus the guard that puts its search back, whatever happens.
-struct Held {
-    job: Option<ActJob>,
-    started: Option<Instant>,
-    soft: Instant,
-    pending: Option<ModelRequest>,
-    /// Rows of `pending` already evaluated, and their responses in order.
-    done_rows: usize,
-    parts: Vec<ModelResponse>,
-    batches: u32,
-    max_rows: u32,
-    rows: u64,
-}
-
-impl Held {
-    fn new(job: ActJob) -> Self {
-        let soft = job.deadline;
-        Held {
-            job: Some(job),
-            started: None,
-            soft,
-            pending: None,
-            done_rows: 0,
-            parts: Vec::new(),
-            batches: 0,
-            max_rows: 0,
-            rows: 0,
-        }
-    }
-
-    fn deadline(&self) -> Instant {
-        self.job.as_ref().map_or_else(Instant::now, |j| j.deadline)
-    }
-
-    fn cancelled(&self) -> bool {
-        self.job.as_ref().is_none_or(|j| j.reply.is_closed())
-    }
-
-    /// Aborts the decision, puts the search back, answers `err`.
-    fn fail(&mut self, err: ServeError) {
-        if let Some(mut job) = self.job.take() {
-            job.search.abort_decision();
-            let _ = job.slot.put_back(job.search, None);
-            let _ = job.reply.send(Err(err));
-        }
-    }
-
-    /// Puts the search back and answers with the decision.
-    fn finish(&mut self, decision: Decision, hard_cut: bool) -> Option<ActOutcome> {
-        let mut job = self.job.take()?;
-        if hard_cut {
-            job.search.abort_decision();
-        }
-        let now = Instant::now();
-        let started = self.started.unwrap_or(now);
-        let decisions = job.slot.put_back(job.search, Some(job.execute_next));
-        let out = ActOutcome {
-            decision,
-            decisions,
-            queue: started.saturating_duration_since(job.arrived),
-            search: now.saturating_duration_since(started),
-            soft_budget: self.soft.saturating_duration_since(job.arrived),
-            batches: self.batches,
-            max_batch_rows: self.max_rows,
-            batch_rows: self.rows,
-            hard_cut,
-        };
-        let _ = job.reply.send(Ok(out.clone()));
-        Some(out)
-    }
-}
-
-impl Drop for Held {
-    fn drop(&mut self) {
-        if let Some(mut job) = self.job.take() {
-            job.search.abort_decision();
-            let _ = job.slot.put_back(job.search, None);
-            // Dropping the reply sender tells the caller (INTERNAL).
-        }
-    }
-}
-
-fn planner_error(e: PlannerError) -> ServeError {
-    match e {
-        PlannerError::Input { field, reason } => ServeError::invalid(field, reason),
-        PlannerError::Config { field, reason } => {
-            ServeError::invalid(format!("overrides.{field}"), reason)
-        }
-        other => ServeError::Internal(other.to_string()),
-    }
-}
-
-enum Step {
-    Pending(ModelRequest),
-    Done(Decision),
-    Failed(ServeError),
-}
-
-fn step(h: &mut Held, resp: Option<ModelResponse>) -> Step {
-    let Some(job) = h.job.as_mut() else {
-        return Step::Failed(ServeError::Internal("job already finished".into()));
-    };
-    let _e = job.span.enter();
-    match catch_unwind(AssertUnwindSafe(|| job.search.poll(resp))) {
-        Ok(Ok(Poll::NeedModel(r))) => Step::Pending(r),
-        Ok(Ok(Poll::Done(d))) => Step::Done(d),
-        Ok(Err(e)) => Step::Failed(planner_error(e)),
-        Err(p) => {
-            let msg = panic_message(&*p);
-            tracing::error!(panic = %msg, "panic in the search");
-            metrics::counter!(m::PANICS, "where" => "search").increment(1);
-            Step::Failed(ServeError::Internal(format!("search panicked: {msg}")))
-        }
-    }
 }
 
 fn kind_label(k: RequestKind) -> &'static str {
@@ -526,6 +171,7 @@ fn model_label(k: RequestKind) -> &'static str {
     }
 }
 
+/// The loop of one evaluator's life.
 struct Loop<'a> {
     cfg: ExecutorConfig,
     spec: ModelSpec,
@@ -560,7 +206,7 @@ impl Loop<'_> {
             }
             if batching && !max_wait.is_zero() && !shutdown {
                 let until = Instant::now() + max_wait;
-                while self.fullest_group() < self.cfg.max_batch_rows as usize {
+                while fullest_kind_rows(&self.pending().1) < self.cfg.max_batch_rows as usize {
                     let now = Instant::now();
                     if now >= until {
                         break;
@@ -598,15 +244,14 @@ impl Loop<'_> {
         }
     }
 
-    /// Rows of the largest group of pending requests of one kind.
-    fn fullest_group(&self) -> usize {
-        let mut rows: BTreeMap<RequestKind, usize> = BTreeMap::new();
-        for h in &self.active {
-            if let Some(r) = &h.pending {
-                *rows.entry(r.kind()).or_default() += r.rows(self.spec.obs_dim) - h.done_rows;
-            }
-        }
-        rows.values().copied().max().unwrap_or(0)
+    /// The pending requests as batching sees them, with the index in `active` of each.
+    fn pending(&self) -> (Vec<usize>, Vec<Pending>) {
+        let o = self.spec.obs_dim;
+        self.active
+            .iter()
+            .enumerate()
+            .filter_map(|(i, h)| h.batching_view(o).map(|p| (i, p)))
+            .unzip()
     }
 
     fn start(&mut self, job: ActJob) {
@@ -616,21 +261,18 @@ impl Loop<'_> {
             return; // Drop puts the search back.
         }
         let now = Instant::now();
-        metrics::histogram!(m::QUEUE_SECONDS).record(
-            now.saturating_duration_since(h.job.as_ref().map_or(now, |j| j.arrived))
-                .as_secs_f64(),
-        );
+        let arrived = h.job().map_or(now, |j| j.arrived);
+        metrics::histogram!(m::QUEUE_SECONDS)
+            .record(now.saturating_duration_since(arrived).as_secs_f64());
         // The margin never takes more than half of the call's budget.
         let deadline = h.deadline();
-        let budget = h.job.as_ref().map_or(Duration::ZERO, |j| {
-            deadline.saturating_duration_since(j.arrived)
-        });
+        let budget = deadline.saturating_duration_since(arrived);
         let margin = self.margins.current().min(budget / 2);
         h.soft = deadline.checked_sub(margin).unwrap_or(now).max(now);
         h.started = Some(now);
         let soft = h.soft;
         let begun = {
-            let Some(job) = h.job.as_mut() else { return };
+            let Some(job) = h.job_mut() else { return };
             let _e = job.span.enter();
             let (obs, cap, executed) = (
                 std::mem::take(&mut job.obs),
@@ -643,7 +285,7 @@ impl Loop<'_> {
         };
         match begun {
             Ok(Ok(())) => {}
-            Ok(Err(e)) => return h.fail(planner_error(e)),
+            Ok(Err(e)) => return h.fail(e.into()),
             Err(p) => {
                 metrics::counter!(m::PANICS, "where" => "search").increment(1);
                 return h.fail(ServeError::Internal(format!(
@@ -652,7 +294,7 @@ impl Loop<'_> {
                 )));
             }
         }
-        match step(&mut h, None) {
+        match h.step(None) {
             Step::Pending(r) => {
                 h.pending = Some(r);
                 self.active.push(h);
@@ -675,8 +317,7 @@ impl Loop<'_> {
             }
             if now >= self.active[i].deadline() {
                 let mut h = self.active.swap_remove(i);
-                let best = h.job.as_ref().and_then(|j| j.search.best_so_far());
-                match best {
+                match h.job().and_then(|j| j.search.best_so_far()) {
                     Some(mut d) => {
                         d.stats.budget_cut = true;
                         self.done(h, d, true);
@@ -685,8 +326,7 @@ impl Loop<'_> {
                         metrics::counter!(m::DEADLINE_OVERRUNS, "outcome" => "no_decision")
                             .increment(1);
                         let ms = h
-                            .job
-                            .as_ref()
+                            .job()
                             .map(|j| {
                                 j.deadline
                                     .saturating_duration_since(j.arrived)
@@ -733,42 +373,21 @@ impl Loop<'_> {
         }
     }
 
-    /// One merged forward pass per kind (earliest deadline first, at most max rows), then polls
-    /// every search that got its rows.
+    /// Runs the passes [`plan_batches`] plans for the pending requests, then polls every
+    /// search whose request is complete.
     fn run_batches(&mut self, ev: &mut dyn Evaluator) {
         let o = self.spec.obs_dim;
-        let mut by_kind: BTreeMap<RequestKind, Vec<usize>> = BTreeMap::new();
-        for (i, h) in self.active.iter().enumerate() {
-            if let Some(r) = &h.pending {
-                by_kind.entry(r.kind()).or_default().push(i);
-            }
-        }
-        let max_rows = self.cfg.max_batch_rows as usize;
+        let (ids, wants) = self.pending();
+        let passes = plan_batches(&wants, self.cfg.max_batch_rows as usize);
         // (active index, response) pairs to deliver.
         let mut deliveries: Vec<(usize, Result<ModelResponse, ServeError>)> = Vec::new();
-        for (kind, mut idx) in by_kind {
-            idx.sort_by_key(|&i| self.active[i].deadline());
+        for pass in passes {
             // (active index, row range of its pending request) in this pass.
-            let mut group: Vec<(usize, std::ops::Range<usize>)> = Vec::new();
-            if max_rows == 0 {
-                // No batching: the earliest request alone, whole.
-                if let Some(&i) = idx.first() {
-                    let r = self.active[i].pending.as_ref().map_or(0, |p| p.rows(o));
-                    group.push((i, 0..r));
-                }
-            } else {
-                let mut room = max_rows;
-                for i in idx {
-                    if room == 0 {
-                        break;
-                    }
-                    let h = &self.active[i];
-                    let r = h.pending.as_ref().map_or(0, |p| p.rows(o));
-                    let take = (r - h.done_rows).min(room);
-                    room -= take;
-                    group.push((i, h.done_rows..h.done_rows + take));
-                }
-            }
+            let group: Vec<(usize, std::ops::Range<usize>)> = pass
+                .slices
+                .iter()
+                .map(|s| (ids[s.request], s.rows.clone()))
+                .collect();
             let parts: Vec<ModelRequest> = group
                 .iter()
                 .filter_map(|(i, range)| {
@@ -781,8 +400,8 @@ impl Loop<'_> {
                 })
                 .collect();
             let rows: Vec<usize> = group.iter().map(|(_, r)| r.len()).collect();
-            let total: usize = rows.iter().sum();
-            let result = self.forward(ev, kind, &parts, total);
+            let total = pass.rows();
+            let result = self.forward(ev, pass.kind, &parts, total);
             match result.and_then(|r| {
                 r.split(&self.spec, &rows)
                     .map_err(|e| ServeError::Internal(e.to_string()))
@@ -832,7 +451,7 @@ impl Loop<'_> {
                     let mut h = self.active.swap_remove(i);
                     h.fail(e);
                 }
-                Ok(part) => match step(&mut self.active[i], Some(part)) {
+                Ok(part) => match self.active[i].step(Some(part)) {
                     Step::Pending(r) => self.active[i].pending = Some(r),
                     Step::Done(d) => {
                         let h = self.active.swap_remove(i);
@@ -897,5 +516,15 @@ impl Drop for Loop<'_> {
         for mut h in self.active.drain(..) {
             h.fail(ServeError::Internal("the planner thread restarted".into()));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn warm_up_buckets_double_up_to_the_row_limit() {
+        assert_eq!(super::buckets(1), vec![1]);
+        assert_eq!(super::buckets(6), vec![1, 2, 4, 6]);
+        assert_eq!(super::buckets(64), vec![1, 2, 4, 8, 16, 32, 64]);
     }
 }

@@ -1,27 +1,23 @@
-//! The `lmap.v1.Planner` service: validation, sessions, deadlines, and the hand-off to the
-//! planner thread. Every handler runs in its own `tracing` span; every error is a
-//! [`ServeError`] mapped to a status in one place ([`crate::error`]).
+//! What the service does, apart from gRPC: validation of every request field, the planner
+//! overrides (checked through [`super::settings`]), episodes, and the Act path from a
+//! validated request to the planner thread and back to a response. Every error is a
+//! [`ServeError`] that names the request field at fault.
 
-use std::collections::HashMap;
-use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use subtle::ConstantTimeEq;
-use tokio::sync::{mpsc, oneshot};
-use tokio_stream::wrappers::ReceiverStream;
-use tokio_stream::{Stream, StreamExt};
-use tonic::{Request, Response, Status, Streaming};
-use tracing::Instrument;
+use tokio::sync::oneshot;
 
+use super::settings::{apply_overrides, settings_of};
 use crate::config::ServerConfig;
 use crate::error::{code_label, ServeError};
-use crate::executor::{ActJob, ActOutcome, Executor, SearchSlot};
+use crate::executor::{ActJob, ActOutcome, Executor};
 use crate::metrics as m;
-use crate::proto::{self, planner_server::Planner};
-use crate::sessions::{NewSession, Sessions};
-use lmap_planner::{Compat, EpisodeSearch, ModelSpec, PlannerConfig, PlannerMode, Selection};
+use crate::proto;
+use crate::sessions::{NewSession, SearchSlot, Sessions};
+use lmap_planner::{EpisodeSearch, ModelSpec};
 
 /// What is served, for `GetModelInfo`.
 #[derive(Debug, Clone)]
@@ -91,7 +87,7 @@ impl Core {
         }
     }
 
-    fn check_auth(&self, md: &tonic::metadata::MetadataMap) -> Result<(), ServeError> {
+    pub(super) fn check_auth(&self, md: &tonic::metadata::MetadataMap) -> Result<(), ServeError> {
         let Some(want) = &self.token else {
             return Ok(());
         };
@@ -105,42 +101,6 @@ impl Core {
             Err(ServeError::Unauthenticated)
         }
     }
-}
-
-/// The tonic service.
-#[derive(Clone)]
-pub struct PlannerService {
-    core: Arc<Core>,
-}
-
-impl PlannerService {
-    pub(crate) fn new(core: Arc<Core>) -> Self {
-        PlannerService { core }
-    }
-}
-
-/// Parses a `grpc-timeout` header value (`<digits><H|M|S|m|u|n>`).
-pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
-    if v.len() < 2 || v.len() > 9 {
-        return None;
-    }
-    let (digits, unit) = v.split_at(v.len() - 1);
-    let n: u64 = digits.parse().ok()?;
-    Some(match unit {
-        "H" => Duration::from_secs(n.saturating_mul(3600)),
-        "M" => Duration::from_secs(n.saturating_mul(60)),
-        "S" => Duration::from_secs(n),
-        "m" => Duration::from_millis(n),
-        "u" => Duration::from_micros(n),
-        "n" => Duration::from_nanos(n),
-        _ => return None,
-    })
-}
-
-fn grpc_timeout(md: &tonic::metadata::MetadataMap) -> Option<Duration> {
-    md.get("grpc-timeout")
-        .and_then(|v| v.to_str().ok())
-        .and_then(parse_grpc_timeout)
 }
 
 /// Checks a client-chosen episode id: 1..=max chars of `[A-Za-z0-9._:-]`.
@@ -163,169 +123,8 @@ pub fn validate_episode_id(id: &str, max_len: usize) -> Result<(), ServeError> {
     Ok(())
 }
 
-fn mode_flag(c: &PlannerConfig) -> bool {
-    c.mode == PlannerMode::PriorArgmax
-}
-
-/// The wire form of planner settings (every field set).
-pub fn settings_of(c: &PlannerConfig) -> proto::PlannerSettings {
-    proto::PlannerSettings {
-        root_candidates: Some(c.root_candidates),
-        root_keep_ratio: Some(c.root_keep_ratio),
-        outcome_samples: Some(c.outcome_samples),
-        codes_per_state: Some(c.codes_per_state),
-        keep_ratio: Some(c.keep_ratio),
-        depth: Some(c.depth),
-        iterations: Some(c.iterations),
-        exploration: Some(c.exploration),
-        widening_alpha: Some(c.widening_alpha),
-        widening_epsilon: Some(c.widening_epsilon),
-        leaf_parallelism: Some(c.leaf_batch),
-        selection: Some(
-            match c.selection {
-                Selection::Uct => "uct",
-                Selection::Puct => "puct",
-            }
-            .into(),
-        ),
-        compat: Some(
-            match c.compat {
-                Compat::Lmap => "lmap",
-                Compat::Official => "official",
-            }
-            .into(),
-        ),
-        widening: Some(c.widening),
-        parallel_expansion: Some(c.parallel_expansion),
-        no_search: Some(mode_flag(c)),
-        tree_discount: Some(c.tree_discount),
-        reroot_tolerance: Some(c.reroot_tolerance),
-    }
-}
-
-/// Applies `overrides` to `base`, checking each against the server limits and then the whole
-/// config against the model; errors name `overrides.<field>`.
-pub fn apply_overrides(
-    base: &PlannerConfig,
-    o: &proto::PlannerSettings,
-    cfg: &ServerConfig,
-    spec: &ModelSpec,
-) -> Result<PlannerConfig, ServeError> {
-    let l = &cfg.limits;
-    let mut c = base.clone();
-    let bound = |field: &str, v: u32, max: u32| -> Result<u32, ServeError> {
-        if v == 0 || v > max {
-            Err(ServeError::invalid(
-                format!("overrides.{field}"),
-                format!("{v} is not in [1, {max}]"),
-            ))
-        } else {
-            Ok(v)
-        }
-    };
-    let finite = |field: &str, v: f32| -> Result<f32, ServeError> {
-        if v.is_finite() {
-            Ok(v)
-        } else {
-            Err(ServeError::invalid(
-                format!("overrides.{field}"),
-                "must be finite",
-            ))
-        }
-    };
-    if let Some(v) = o.root_candidates {
-        c.root_candidates = bound("root_candidates", v, l.max_root_candidates)?;
-    }
-    if let Some(v) = o.codes_per_state {
-        c.codes_per_state = bound("codes_per_state", v, l.max_root_candidates)?;
-    }
-    if let Some(v) = o.outcome_samples {
-        c.outcome_samples = bound("outcome_samples", v, l.max_outcome_samples)?;
-    }
-    if let Some(v) = o.depth {
-        c.depth = bound("depth", v, l.max_depth)?;
-    }
-    if let Some(v) = o.iterations {
-        c.iterations = bound("iterations", v, l.max_iterations)?;
-    }
-    if let Some(v) = o.leaf_parallelism {
-        c.leaf_batch = bound("leaf_parallelism", v, l.max_leaf_parallelism)?;
-    }
-    if let Some(v) = o.root_keep_ratio {
-        c.root_keep_ratio = finite("root_keep_ratio", v)?;
-    }
-    if let Some(v) = o.keep_ratio {
-        c.keep_ratio = finite("keep_ratio", v)?;
-    }
-    if let Some(v) = o.exploration {
-        c.exploration = finite("exploration", v)?;
-    }
-    if let Some(v) = o.widening_alpha {
-        c.widening_alpha = finite("widening_alpha", v)?;
-    }
-    if let Some(v) = o.widening_epsilon {
-        c.widening_epsilon = finite("widening_epsilon", v)?;
-    }
-    if let Some(v) = o.tree_discount {
-        c.tree_discount = finite("tree_discount", v)?;
-    }
-    if let Some(v) = o.reroot_tolerance {
-        c.reroot_tolerance = finite("reroot_tolerance", v)?;
-    }
-    if let Some(v) = &o.selection {
-        c.selection = match v.as_str() {
-            "uct" => Selection::Uct,
-            "puct" => Selection::Puct,
-            _ => {
-                return Err(ServeError::invalid(
-                    "overrides.selection",
-                    format!("{v:?} is not \"uct\" or \"puct\""),
-                ))
-            }
-        };
-    }
-    if let Some(v) = &o.compat {
-        c.compat = match v.as_str() {
-            "lmap" => Compat::Lmap,
-            "official" => Compat::Official,
-            _ => {
-                return Err(ServeError::invalid(
-                    "overrides.compat",
-                    format!("{v:?} is not \"lmap\" or \"official\""),
-                ))
-            }
-        };
-    }
-    if let Some(v) = o.widening {
-        c.widening = v;
-    }
-    if let Some(v) = o.parallel_expansion {
-        c.parallel_expansion = v;
-    }
-    if let Some(v) = o.no_search {
-        c.mode = if v {
-            PlannerMode::PriorArgmax
-        } else {
-            PlannerMode::Mcts
-        };
-    }
-    c.max_nodes = c.max_nodes.min(l.max_tree_nodes);
-    c.validate(spec).map_err(|e| match e {
-        lmap_planner::PlannerError::Config { field, reason } => {
-            let wire = if field == "leaf_batch" {
-                "leaf_parallelism"
-            } else {
-                field
-            };
-            ServeError::invalid(format!("overrides.{wire}"), reason)
-        }
-        other => ServeError::invalid("overrides", other.to_string()),
-    })?;
-    Ok(c)
-}
-
 impl Core {
-    fn model_info(&self) -> proto::ModelInfo {
+    pub(super) fn model_info(&self) -> proto::ModelInfo {
         let l = &self.cfg.limits;
         proto::ModelInfo {
             env_id: self.identity.env_id.clone(),
@@ -365,7 +164,7 @@ impl Core {
         Ok(v)
     }
 
-    fn start_episode(
+    pub(super) fn start_episode(
         &self,
         req: proto::StartEpisodeRequest,
     ) -> Result<proto::StartEpisodeResponse, ServeError> {
@@ -389,8 +188,7 @@ impl Core {
             &self.spec,
         )?;
         let seed = req.seed.unwrap_or_else(rand::random::<u64>);
-        let search = EpisodeSearch::new(self.spec, settings.clone(), seed)
-            .map_err(|e| ServeError::invalid("overrides", e.to_string()))?;
+        let search = EpisodeSearch::new(self.spec, settings.clone(), seed)?;
         let wire = settings_of(&settings);
         let s = self.sessions.open(NewSession {
             id: id.clone(),
@@ -408,7 +206,7 @@ impl Core {
         })
     }
 
-    fn end_episode(
+    pub(super) fn end_episode(
         &self,
         req: proto::EndEpisodeRequest,
     ) -> Result<proto::EndEpisodeResponse, ServeError> {
@@ -417,7 +215,7 @@ impl Core {
         Ok(proto::EndEpisodeResponse { decisions })
     }
 
-    async fn act(
+    pub(super) async fn act(
         &self,
         req: proto::ActRequest,
         timeout: Option<Duration>,
@@ -558,7 +356,7 @@ impl Core {
         })
     }
 
-    async fn stream_message(&self, msg: proto::StreamRequest) -> proto::StreamResponse {
+    pub(super) async fn stream_message(&self, msg: proto::StreamRequest) -> proto::StreamResponse {
         use proto::stream_request::Request as Rq;
         use proto::stream_response::Response as Rs;
         let arrived = Instant::now();
@@ -582,146 +380,12 @@ impl Core {
 }
 
 /// The episode a stream message is about.
-fn stream_episode(msg: &proto::StreamRequest) -> Option<&str> {
+pub(super) fn stream_episode(msg: &proto::StreamRequest) -> Option<&str> {
     use proto::stream_request::Request as Rq;
     match &msg.request {
         Some(Rq::Start(s)) if !s.episode_id.is_empty() => Some(&s.episode_id),
         Some(Rq::Act(a)) => Some(&a.episode_id),
         Some(Rq::End(e)) => Some(&e.episode_id),
         _ => None,
-    }
-}
-
-type ResponseStream = Pin<Box<dyn Stream<Item = Result<proto::StreamResponse, Status>> + Send>>;
-
-/// Messages of one ActStream processed concurrently (answers stay in request order).
-const STREAM_IN_FLIGHT: usize = 64;
-
-#[tonic::async_trait]
-impl Planner for PlannerService {
-    async fn get_model_info(
-        &self,
-        request: Request<proto::GetModelInfoRequest>,
-    ) -> Result<Response<proto::ModelInfo>, Status> {
-        let span = tracing::info_span!("GetModelInfo");
-        let _e = span.enter();
-        self.core.check_auth(request.metadata())?;
-        Ok(Response::new(self.core.model_info()))
-    }
-
-    async fn start_episode(
-        &self,
-        request: Request<proto::StartEpisodeRequest>,
-    ) -> Result<Response<proto::StartEpisodeResponse>, Status> {
-        let span = tracing::info_span!("StartEpisode", episode_id = tracing::field::Empty);
-        let _e = span.enter();
-        self.core.check_auth(request.metadata())?;
-        let r = self.core.start_episode(request.into_inner());
-        if let Err(e) = &r {
-            tracing::debug!(error = %e, "StartEpisode failed");
-        }
-        Ok(Response::new(r?))
-    }
-
-    async fn act(
-        &self,
-        request: Request<proto::ActRequest>,
-    ) -> Result<Response<proto::ActResponse>, Status> {
-        let arrived = Instant::now();
-        let span = tracing::info_span!(
-            "Act",
-            episode_id = %request.get_ref().episode_id.chars().take(64).collect::<String>(),
-            budget_ms = tracing::field::Empty,
-            iterations = tracing::field::Empty,
-            nodes = tracing::field::Empty,
-        );
-        let core = self.core.clone();
-        async move {
-            core.check_auth(request.metadata())?;
-            let timeout = grpc_timeout(request.metadata());
-            let r = core.act(request.into_inner(), timeout, arrived).await;
-            if let Err(e) = &r {
-                tracing::debug!(error = %e, "Act failed");
-            }
-            Ok(Response::new(r?))
-        }
-        .instrument(span)
-        .await
-    }
-
-    async fn end_episode(
-        &self,
-        request: Request<proto::EndEpisodeRequest>,
-    ) -> Result<Response<proto::EndEpisodeResponse>, Status> {
-        let span = tracing::info_span!("EndEpisode", episode_id = %request.get_ref().episode_id.chars().take(64).collect::<String>());
-        let _e = span.enter();
-        self.core.check_auth(request.metadata())?;
-        Ok(Response::new(self.core.end_episode(request.into_inner())?))
-    }
-
-    type ActStreamStream = ResponseStream;
-
-    async fn act_stream(
-        &self,
-        request: Request<Streaming<proto::StreamRequest>>,
-    ) -> Result<Response<Self::ActStreamStream>, Status> {
-        self.core.check_auth(request.metadata())?;
-        let span = tracing::info_span!("ActStream");
-        let mut input = request.into_inner();
-        let (order_tx, mut order_rx) =
-            mpsc::channel::<oneshot::Receiver<proto::StreamResponse>>(STREAM_IN_FLIGHT);
-        let (out_tx, out_rx) = mpsc::channel(STREAM_IN_FLIGHT);
-        let core = self.core.clone();
-        let reader_out = out_tx.clone();
-        tokio::spawn(
-            async move {
-                // Messages of one episode run one after the other (in request order); those of
-                // different episodes run concurrently.
-                let mut last: HashMap<String, oneshot::Receiver<()>> = HashMap::new();
-                while let Some(item) = input.next().await {
-                    match item {
-                        Ok(msg) => {
-                            let (tx, rx) = oneshot::channel();
-                            if order_tx.send(rx).await.is_err() {
-                                break;
-                            }
-                            let (done_tx, done_rx) = oneshot::channel::<()>();
-                            let prev = match stream_episode(&msg) {
-                                Some(id) => last.insert(id.to_string(), done_rx),
-                                None => None,
-                            };
-                            let core = core.clone();
-                            tokio::spawn(
-                                async move {
-                                    if let Some(p) = prev {
-                                        let _ = p.await;
-                                    }
-                                    let _ = tx.send(core.stream_message(msg).await);
-                                    let _ = done_tx.send(());
-                                }
-                                .in_current_span(),
-                            );
-                        }
-                        Err(status) => {
-                            // A malformed or oversized message ends the stream with its status.
-                            let _ = reader_out.send(Err(status)).await;
-                            break;
-                        }
-                    }
-                }
-            }
-            .instrument(span),
-        );
-        tokio::spawn(async move {
-            while let Some(rx) = order_rx.recv().await {
-                let Ok(resp) = rx.await else { continue };
-                if out_tx.send(Ok(resp)).await.is_err() {
-                    break;
-                }
-            }
-        });
-        Ok(Response::new(
-            Box::pin(ReceiverStream::new(out_rx)) as ResponseStream
-        ))
     }
 }
