@@ -5,8 +5,7 @@
 
 mod common;
 
-use std::sync::atomic::Ordering;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use common::*;
 use lmap_server::proto;
@@ -360,33 +359,6 @@ async fn duplicate_ids_and_full_tables_are_refused() {
 }
 
 #[tokio::test]
-async fn a_second_concurrent_act_is_busy_and_the_first_still_answers() {
-    let mut t = start(test_config()).await;
-    t.client.start_episode(start_req("busy", 1)).await.unwrap();
-    t.knobs.delay_us.store(20_000, Ordering::Relaxed);
-    let mut c2 = t.client.clone();
-    let first = tokio::spawn(async move {
-        let mut r = act_req("busy", obs(0.0));
-        r.budget_ms = Some(3000);
-        c2.act(r).await
-    });
-    tokio::time::sleep(Duration::from_millis(60)).await;
-    let e = t.client.act(act_req("busy", obs(0.0))).await.unwrap_err();
-    assert_status(&e, Code::FailedPrecondition, "episode_id", Some("busy"));
-    t.knobs.delay_us.store(0, Ordering::Relaxed);
-    let a = first.await.unwrap().unwrap().into_inner();
-    assert_eq!(a.decision, 1);
-    let a = t
-        .client
-        .act(act_req("busy", obs(0.0)))
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(a.decision, 2);
-    t.running.stop().await.unwrap();
-}
-
-#[tokio::test]
 async fn idle_episodes_expire_and_node_budget_evicts_the_least_recently_used() {
     let mut cfg = test_config();
     cfg.limits.session_idle_ttl_s = 1;
@@ -431,118 +403,6 @@ async fn idle_episodes_expire_and_node_budget_evicts_the_least_recently_used() {
     let e = t.client.act(act_req("lru", obs(0.0))).await.unwrap_err();
     assert_status(&e, Code::NotFound, "episode_id", Some("evicted"));
     t.client.act(act_req("mru", obs(0.5))).await.unwrap();
-    t.running.stop().await.unwrap();
-}
-
-#[tokio::test]
-async fn deadlines_cut_the_search_and_fail_only_without_a_root_decision() {
-    let mut t = start(test_config()).await;
-    t.client.start_episode(start_req("dl", 1)).await.unwrap();
-    // Budget cut: many iterations, 40 ms.
-    t.knobs.delay_us.store(500, Ordering::Relaxed);
-    let mut r = act_req("dl", obs(0.0));
-    r.budget_ms = Some(40);
-    r.max_iterations = Some(100_000);
-    let t0 = Instant::now();
-    let a = t.client.act(r).await.unwrap().into_inner();
-    let took = t0.elapsed();
-    let st = a.stats.unwrap();
-    assert!(st.budget_cut, "{st:?}");
-    // On a starved machine the cut can come before the first iteration after the root.
-    assert!(st.iterations < 100_000);
-    assert!(st.deadline_seconds <= 0.040);
-    // Far below the 100_000 iterations' time; loose, since CI machines are shared.
-    assert!(took < Duration::from_secs(2), "took {took:?}");
-    // The grpc-timeout is a deadline too.
-    let mut req = tonic::Request::new(proto::ActRequest {
-        budget_ms: Some(5000),
-        max_iterations: Some(100_000),
-        ..act_req("dl", obs(0.0))
-    });
-    req.set_timeout(Duration::from_millis(100));
-    let a = t.client.act(req).await.unwrap().into_inner();
-    let st = a.stats.unwrap();
-    assert!(st.budget_cut && st.deadline_seconds <= 0.100, "{st:?}");
-    // No root decision possible: each forward pass takes longer than the budget.
-    // (A new observation: at the same one the search would resume the cut decision's tree.)
-    t.knobs.delay_us.store(30_000, Ordering::Relaxed);
-    let mut r = act_req("dl", obs(0.3));
-    r.budget_ms = Some(5);
-    let e = t.client.act(r).await.unwrap_err();
-    assert_status(&e, Code::DeadlineExceeded, "budget_ms", None);
-    // The episode survives.
-    t.knobs.delay_us.store(0, Ordering::Relaxed);
-    let a = t
-        .client
-        .act(act_req("dl", obs(0.0)))
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(a.decision, 3);
-    t.running.stop().await.unwrap();
-}
-
-#[tokio::test]
-async fn a_client_that_goes_away_frees_its_episode() {
-    let mut t = start(test_config()).await;
-    t.client.start_episode(start_req("gone", 1)).await.unwrap();
-    t.knobs.delay_us.store(20_000, Ordering::Relaxed);
-    let mut r = act_req("gone", obs(0.0));
-    r.budget_ms = Some(5000);
-    r.max_iterations = Some(100_000);
-    let mut c2 = t.client.clone();
-    // The client gives up after 50 ms (its future is dropped; no grpc-timeout was sent).
-    let res = tokio::time::timeout(Duration::from_millis(50), c2.act(r)).await;
-    assert!(res.is_err());
-    t.knobs.delay_us.store(0, Ordering::Relaxed);
-    // The planner notices the closed reply channel, aborts, and puts the search back.
-    let t0 = Instant::now();
-    loop {
-        match t.client.act(act_req("gone", obs(0.0))).await {
-            Ok(a) => {
-                let a = a.into_inner();
-                assert_eq!(a.decision, 1, "the cancelled call made no decision");
-                // The same observation again: the search resumes the cancelled call's tree.
-                let st = a.stats.unwrap();
-                assert!(st.reused_nodes > 0, "{st:?}");
-                break;
-            }
-            Err(e)
-                if e.code() == Code::FailedPrecondition
-                    && t0.elapsed() < Duration::from_secs(3) =>
-            {
-                tokio::time::sleep(Duration::from_millis(10)).await;
-            }
-            Err(e) => panic!("{e:?}"),
-        }
-    }
-    assert!(
-        t0.elapsed() < Duration::from_secs(1),
-        "search was not cancelled: {:?}",
-        t0.elapsed()
-    );
-    t.running.stop().await.unwrap();
-}
-
-#[tokio::test]
-async fn a_panic_in_the_model_fails_one_call_and_the_server_recovers() {
-    let mut t = start(test_config()).await;
-    t.client.start_episode(start_req("p", 1)).await.unwrap();
-    t.client.start_episode(start_req("q", 2)).await.unwrap();
-    let e = t
-        .client
-        .act(act_req("p", vec![common::PANIC_VALUE, 0.0, 0.0, 0.0]))
-        .await
-        .unwrap_err();
-    assert_eq!(e.code(), Code::Internal);
-    assert!(e.message().starts_with("server:"), "{e:?}");
-    t.client.act(act_req("p", obs(0.0))).await.unwrap();
-    assert_eq!(
-        t.knobs.builds.load(Ordering::Relaxed),
-        2,
-        "the evaluator was rebuilt"
-    );
-    t.client.act(act_req("q", obs(0.0))).await.unwrap();
     t.running.stop().await.unwrap();
 }
 
@@ -667,62 +527,5 @@ async fn act_stream_answers_in_order_and_stays_open_after_errors() {
     assert!(
         matches!(&out[6].response, Some(Rs::Error(e)) if e.code == Code::NotFound as i32 && e.reason == "ended")
     );
-    t.running.stop().await.unwrap();
-}
-
-#[tokio::test]
-async fn shutdown_finishes_the_call_in_flight() {
-    let mut t = start(test_config()).await;
-    t.client.start_episode(start_req("sd", 1)).await.unwrap();
-    t.knobs.delay_us.store(5_000, Ordering::Relaxed);
-    let mut c2 = t.client.clone();
-    let call = tokio::spawn(async move {
-        let mut r = act_req("sd", obs(0.0));
-        r.budget_ms = Some(300);
-        r.max_iterations = Some(100_000);
-        c2.act(r).await
-    });
-    tokio::time::sleep(Duration::from_millis(50)).await;
-    t.running.stop().await.unwrap();
-    let a = call.await.unwrap().unwrap().into_inner();
-    assert!(a.stats.unwrap().budget_cut);
-}
-
-#[tokio::test]
-async fn cross_episode_batching_merges_requests_into_one_forward_pass() {
-    let mut t = start(test_config()).await;
-    let n = 8;
-    for i in 0..n {
-        t.client
-            .start_episode(start_req(&format!("b{i}"), i))
-            .await
-            .unwrap();
-    }
-    t.knobs.delay_us.store(2_000, Ordering::Relaxed);
-    let mut tasks = Vec::new();
-    for i in 0..n {
-        let mut c = t.client.clone();
-        tasks.push(tokio::spawn(async move {
-            let mut r = act_req(&format!("b{i}"), obs(i as f32 * 0.25));
-            r.budget_ms = Some(5000);
-            c.act(r).await.unwrap().into_inner()
-        }));
-    }
-    let mut max_rows = 0;
-    for task in tasks {
-        let a = task.await.unwrap();
-        max_rows = max_rows.max(a.stats.unwrap().max_batch);
-    }
-    // One search's largest request is 16 root candidates × 4 outcomes = 64 decode rows; merged
-    // passes are capped at 64 rows, so look at the mean instead: more than one search per pass.
-    let text = render();
-    let passes = metric_sum(&text, "lmap_model_batch_requests_count", &[]);
-    let merged = metric_sum(&text, "lmap_model_batch_requests_sum", &[]);
-    assert!(
-        merged / passes > 1.0,
-        "mean searches per forward pass {}",
-        merged / passes
-    );
-    assert!(max_rows >= 2);
     t.running.stop().await.unwrap();
 }

@@ -1,9 +1,9 @@
 //! Shared helpers of the in-process service tests: a fake backend (seeded random world, an
-//! optional per-forward delay, a panic trigger), a server on an ephemeral loopback port, a
-//! tonic client, and status assertions.
+//! optional per-forward delay, a panic trigger, a hold on the planner thread's start), a server
+//! on an ephemeral loopback port, a tonic client, and status assertions.
 #![allow(dead_code)]
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -37,6 +37,9 @@ pub struct Knobs {
     pub forwards: AtomicU64,
     /// Evaluators built (1 + rebuilds).
     pub builds: AtomicU64,
+    /// While set, building the evaluator waits: the planner thread has not started, and Acts
+    /// stay in its queue.
+    pub hold: AtomicBool,
 }
 
 struct Fake {
@@ -73,6 +76,9 @@ pub fn fake_backend(knobs: Arc<Knobs>) -> Backend {
         },
         normalizer: None,
         factory: Box::new(move || {
+            while knobs.hold.load(Ordering::SeqCst) {
+                std::thread::sleep(Duration::from_millis(1));
+            }
             knobs.builds.fetch_add(1, Ordering::Relaxed);
             Ok(Box::new(Fake {
                 inner: WorldEvaluator::new(RandomWorld::new(SPEC, 11)),
@@ -102,18 +108,47 @@ pub struct TestServer {
 }
 
 pub async fn start(cfg: ServerConfig) -> TestServer {
+    let t = start_held(cfg).await;
+    t.knobs.hold.store(false, Ordering::SeqCst);
+    t.running.ready().await;
+    t
+}
+
+/// A server whose planner thread waits for `knobs.hold` to be cleared before it builds the
+/// evaluator (and so before it takes any Act from its queue).
+pub async fn start_held(cfg: ServerConfig) -> TestServer {
     let _ = lmap_server::metrics::install();
     let knobs = Arc::new(Knobs::default());
+    knobs.hold.store(true, Ordering::SeqCst);
     let running = server::spawn(cfg, fake_backend(knobs.clone()))
         .await
         .unwrap();
-    running.ready().await;
     let client = connect(running.addr).await;
     TestServer {
         running,
         client,
         knobs,
     }
+}
+
+/// Waits until `cond` holds, polling; panics after a minute (a hang, not a slow machine).
+pub async fn wait_until(what: &str, mut cond: impl FnMut() -> bool) {
+    let t0 = std::time::Instant::now();
+    while !cond() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "never happened: {what}"
+        );
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+}
+
+/// Waits until the fake model has run `n` forward passes in all.
+pub async fn wait_for_forwards(knobs: &Knobs, n: u64) {
+    wait_until(&format!("{n} forward passes"), || {
+        knobs.forwards.load(Ordering::SeqCst) >= n
+    })
+    .await
 }
 
 pub async fn connect(addr: std::net::SocketAddr) -> PlannerClient<Channel> {
