@@ -51,6 +51,18 @@ pub enum Selection {
     Puct,
 }
 
+/// How far outside the data a (state, code) pair lies, for the support penalty.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum SupportMeasure {
+    /// The decoder's reconstruction error of the state, mean_i (ŝ0_i − s_i)² in normalized
+    /// units (the official code's out-of-distribution term, which it multiplies by zero).
+    #[default]
+    Reconstruction,
+    /// −ln p(z|s): codes the behaviour data rarely took at that state.
+    Prior,
+}
+
 /// All planner options. Defaults are the paper's locomotion settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -106,12 +118,12 @@ pub struct PlannerConfig {
     pub warm_trees: bool,
     /// Re-rooting tolerance: RMS distance sqrt(mean_i (s_i − ŝ_i)²) in normalized state units.
     pub reroot_tolerance: f32,
-    /// β of the support penalty: a code's value at a state is lowered by β times the decoder's
-    /// reconstruction error of that state, mean_i (ŝ0_i − s_i)² in normalized units (the official
-    /// code's out-of-distribution term, which it multiplies by zero). States the data covers
-    /// reconstruct well and keep their value; the search stops trusting the returns the decoder
-    /// predicts where it has not been trained. 0 turns it off.
+    /// β of the support penalty: a code's value at a state is lowered by β times how far
+    /// outside the data the pair lies, by `support_measure`, so that the search stops trusting the
+    /// returns the decoder predicts where it has not been trained. 0 turns it off.
     pub support_penalty: f32,
+    /// What measures the distance from the data for `support_penalty`.
+    pub support_measure: SupportMeasure,
 }
 
 impl Default for PlannerConfig {
@@ -140,6 +152,7 @@ impl Default for PlannerConfig {
             warm_trees: true,
             reroot_tolerance: 0.05,
             support_penalty: 0.0,
+            support_measure: SupportMeasure::Reconstruction,
         }
     }
 }

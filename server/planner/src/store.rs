@@ -82,8 +82,8 @@ pub(crate) struct TableStore {
     pub(crate) e_prior: Vec<f32>,
     /// R̂0(s, z), normalized.
     pub(crate) e_r0: Vec<f32>,
-    /// The decoder's reconstruction error of s, mean_i (ŝ0_i − s_i)² (support penalty).
-    pub(crate) e_recon: Vec<f32>,
+    /// How far outside the data (s, z) lies, by the configured support measure.
+    pub(crate) e_support: Vec<f32>,
     /// [n_entries, L·A] macro of z at s, raw action units.
     pub(crate) e_macro0: Vec<f32>,
     // ---- per outcome [n_entries, N]
@@ -107,8 +107,8 @@ pub(crate) struct NewEntry<'a> {
     pub(crate) code: u32,
     pub(crate) prior: f32,
     pub(crate) r0: f32,
-    /// mean_i (ŝ0_i − s_i)².
-    pub(crate) recon: f32,
+    /// How far outside the data (s, z) lies (`SupportMeasure`).
+    pub(crate) support: f32,
     /// [L·A]
     pub(crate) macro0: &'a [f32],
     /// [N] (outcome code, r1, next state, p_term)
@@ -128,7 +128,7 @@ impl TableStore {
             e_code: Vec::new(),
             e_prior: Vec::new(),
             e_r0: Vec::new(),
-            e_recon: Vec::new(),
+            e_support: Vec::new(),
             e_macro0: Vec::new(),
             o_code: Vec::new(),
             o_r1: Vec::new(),
@@ -167,7 +167,7 @@ impl TableStore {
             self.e_code.push(e.code);
             self.e_prior.push(e.prior);
             self.e_r0.push(e.r0);
-            self.e_recon.push(e.recon);
+            self.e_support.push(e.support);
             self.e_macro0.extend_from_slice(e.macro0);
             for &(z, r1, next, pt) in &e.outcomes {
                 self.o_code.push(z);
@@ -207,11 +207,11 @@ impl TableStore {
     }
 
     /// The short-backup value `(R̂0 + g·Σ_j R̂1) / (N + 1)` with outcome discount `g`, less
-    /// `penalty` (β) times the reconstruction error of the entry's state.
+    /// `penalty` (β) times the entry's distance from the data.
     pub(crate) fn q(&self, e: EntryId, g: f64, penalty: f64) -> f64 {
         let q = (self.e_r0[e as usize] as f64 + g * self.sum_r1(e)) / (self.n_out as f64 + 1.0);
         if penalty > 0.0 {
-            q - penalty * self.e_recon[e as usize] as f64
+            q - penalty * self.e_support[e as usize] as f64
         } else {
             q
         }

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use super::walk::Walk;
 use super::{Await, Flow, Step};
+use crate::config::SupportMeasure;
 use crate::error::PlannerError;
 use crate::model::{DecodedBatch, ModelRequest, ModelResponse, ModelSpec};
 use crate::sampling;
@@ -180,7 +181,15 @@ impl ExpansionBatch {
             BatchStage::Decode => {
                 let n = self.codes.len() * n_out;
                 let d = expect_decoded(resp, spec, n, true, "decode")?;
-                self.store(&d, spec, states, tables, disc, penalty);
+                self.store(
+                    &d,
+                    spec,
+                    states,
+                    tables,
+                    disc,
+                    penalty,
+                    w.config.support_measure,
+                );
                 return Ok(None);
             }
         }
@@ -188,7 +197,7 @@ impl ExpansionBatch {
     }
 
     /// One table per state from the decoded rows, its kept codes the top ones by q (with
-    /// outcome discount `disc`, less `penalty` times the state's reconstruction error).
+    /// outcome discount `disc`, less `penalty` times the code's distance from the data).
     fn store(
         &self,
         d: &DecodedBatch,
@@ -197,6 +206,7 @@ impl ExpansionBatch {
         tables: &mut TableStore,
         disc: f64,
         penalty: f64,
+        measure: SupportMeasure,
     ) {
         let n_out = tables.n_out;
         let o = spec.obs_dim;
@@ -214,12 +224,18 @@ impl ExpansionBatch {
                     })
                     .collect();
                 // Token 0 depends on (s, z) only: take the first outcome's row.
-                let recon = reconstruction_error(&d.s0[base * o..(base + 1) * o], states.get(s));
+                let support = match measure {
+                    SupportMeasure::Reconstruction => {
+                        reconstruction_error(&d.s0[base * o..(base + 1) * o], states.get(s))
+                    }
+                    // Sampled codes have mass: the log is finite.
+                    SupportMeasure::Prior => -self.priors[r].max(f32::MIN_POSITIVE).ln(),
+                };
                 entries.push(NewEntry {
                     code: self.codes[r],
                     prior: self.priors[r],
                     r0: d.r0[base],
-                    recon,
+                    support,
                     macro0: &d.macro0[base * mw..(base + 1) * mw],
                     outcomes,
                 });
@@ -232,7 +248,7 @@ impl ExpansionBatch {
                     let s1: f64 = e.outcomes.iter().map(|x| x.1 as f64).sum();
                     let q = (e.r0 as f64 + disc * s1) / (n_out as f64 + 1.0);
                     if penalty > 0.0 {
-                        q - penalty * e.recon as f64
+                        q - penalty * e.support as f64
                     } else {
                         q
                     }

@@ -105,7 +105,7 @@ impl EpisodeSearch {
                     code: old.e_code[e as usize],
                     prior: old.e_prior[e as usize],
                     r0: old.e_r0[e as usize],
-                    recon: old.e_recon[e as usize],
+                    support: old.e_support[e as usize],
                     macro0: old.macro0(e),
                     outcomes: outs,
                 });
