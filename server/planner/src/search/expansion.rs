@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use super::walk::Walk;
 use super::{Await, Flow, Step};
-use crate::config::SupportMeasure;
+use crate::config::{PlannerConfig, SupportMeasure};
 use crate::error::PlannerError;
 use crate::model::{DecodedBatch, ModelRequest, ModelResponse, ModelSpec};
 use crate::sampling;
@@ -145,7 +145,6 @@ impl ExpansionBatch {
         w: &mut Walk<'_>,
     ) -> Result<Option<ModelRequest>, PlannerError> {
         let disc = w.disc();
-        let penalty = w.config.support_penalty as f64;
         let (rng, spec, states, tables) = (&mut *w.rng, w.spec, &mut *w.states, &mut *w.tables);
         let k = spec.codebook_size;
         let n_out = tables.n_out;
@@ -181,15 +180,7 @@ impl ExpansionBatch {
             BatchStage::Decode => {
                 let n = self.codes.len() * n_out;
                 let d = expect_decoded(resp, spec, n, true, "decode")?;
-                self.store(
-                    &d,
-                    spec,
-                    states,
-                    tables,
-                    disc,
-                    penalty,
-                    w.config.support_measure,
-                );
+                self.store(&d, spec, states, tables, disc, w.config);
                 return Ok(None);
             }
         }
@@ -205,9 +196,9 @@ impl ExpansionBatch {
         states: &mut StateStore,
         tables: &mut TableStore,
         disc: f64,
-        penalty: f64,
-        measure: SupportMeasure,
+        config: &PlannerConfig,
     ) {
+        let (penalty, measure) = (config.support_penalty as f64, config.support_measure);
         let n_out = tables.n_out;
         let o = spec.obs_dim;
         let mw = spec.macro_width();
