@@ -294,6 +294,17 @@ fn the_inference_api_returns_distributions_and_raw_unit_macros_and_names_bad_inp
     assert!(err.contains("codebook"), "{err}");
 }
 
+// bf16 inference against f32 (the f32 engine and the training graph): the largest absolute
+// difference over the 300 rows below on the tiny checkpoint. Measured over six runs (x86-64 with
+// AVX-512, MKL's bf16 products; the tiny training is not bit-reproducible run to run):
+// probabilities 3.4e-4 to 6.0e-4, decoded outputs 1.5e-3 to 2.3e-3 (always s1; r0, r1 and p_term
+// 3e-4 to 6e-4). The bounds leave a margin of 3 to 7× for other machines and BLAS kernels (AMX,
+// AVX512-BF16 accumulate in another order): 2e-3 and 1e-2. A bf16 attention whose position 1
+// ignores its prefix misses them by 4× and 11× (p(z'|z,s) 8.6e-3 to 1.7e-2, s1 0.11); the former
+// bounds, 0.1 and 0.5, passed it.
+const BF16_PROBS_TOL: f32 = 2e-3;
+const BF16_DECODED_TOL: f32 = 1e-2;
+
 /// States with repeats, codes with repeats: what a search's batches look like.
 fn repeated_rows(o: usize, k: u32) -> (Vec<f32>, Vec<u32>, Vec<u32>) {
     let mut states = Vec::new();
@@ -338,7 +349,10 @@ fn shared_prefixes_and_merged_duplicates_compute_the_same_values_with_fewer_toke
             .fold(0.0f32, f32::max);
         assert!(worst <= tol, "{what}: max difference {worst} > {tol}");
     };
-    for (model, tol) in [(&fast, 1e-5), (&bf16, 0.1)] {
+    for (model, tol, decoded_tol) in [
+        (&fast, 1e-5, 5e-5),
+        (&bf16, BF16_PROBS_TOL, BF16_DECODED_TOL),
+    ] {
         close(
             &full.code_probs(&states).unwrap(),
             &model.code_probs(&states).unwrap(),
@@ -362,7 +376,7 @@ fn shared_prefixes_and_merged_duplicates_compute_the_same_values_with_fewer_toke
             (&a.macro0, &b.macro0, "macro0"),
             (&a.p_term, &b.p_term, "p_term"),
         ] {
-            close(x, y, tol * 5.0, what);
+            close(x, y, decoded_tol, what);
         }
     }
     full.reset_counters();
@@ -397,15 +411,16 @@ fn the_inference_engine_matches_the_training_graph() {
     };
     let flat =
         |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).contiguous().view([-1])).unwrap();
-    for (options, tol) in [
-        (InferenceOptions::full_work(), 1e-4),
-        (InferenceOptions::default(), 1e-4),
+    for (options, tol, decoded_tol) in [
+        (InferenceOptions::full_work(), 1e-4, 5e-4),
+        (InferenceOptions::default(), 1e-4, 5e-4),
         (
             InferenceOptions {
                 precision: Precision::Bf16,
                 ..Default::default()
             },
-            0.1,
+            BF16_PROBS_TOL,
+            BF16_DECODED_TOL,
         ),
     ] {
         let model = lmap_models::InferenceModel::with_options(
@@ -426,14 +441,10 @@ fn the_inference_engine_matches_the_training_graph() {
             )
         });
         let what = format!("{options:?}");
-        assert!(
-            worst(&model.code_probs(&states).unwrap(), &p0) <= tol,
-            "p(z|s) {what}"
-        );
-        assert!(
-            worst(&model.outcome_probs(&states, &codes).unwrap(), &p1) <= tol,
-            "p(z'|z,s) {what}"
-        );
+        let w = worst(&model.code_probs(&states).unwrap(), &p0);
+        assert!(w <= tol, "p(z|s) {what}: max difference {w} > {tol}");
+        let w = worst(&model.outcome_probs(&states, &codes).unwrap(), &p1);
+        assert!(w <= tol, "p(z'|z,s) {what}: max difference {w} > {tol}");
         let d = model.decode(&states, &codes, Some(&outcomes)).unwrap();
         let m = manifest.shape.macro_dim() as i64;
         let token = |t: i64| dec.select(1, t);
@@ -455,7 +466,10 @@ fn the_inference_engine_matches_the_training_graph() {
             ),
         ] {
             let w = worst(&got, &want);
-            assert!(w <= 5.0 * tol, "{name} {what}: max difference {w}");
+            assert!(
+                w <= decoded_tol,
+                "{name} {what}: max difference {w} > {decoded_tol}"
+            );
         }
     }
 }
