@@ -305,7 +305,7 @@ fn respond(req: &Request<Incoming>, handle: &PrometheusHandle) -> Response<Full<
 mod tests {
     use super::*;
     use std::collections::VecDeque;
-    use std::io::{Error, ErrorKind};
+    use std::io::Error;
 
     #[test]
     fn the_pause_doubles_to_a_cap_and_a_success_resets_it() {
@@ -337,7 +337,7 @@ mod tests {
 
     #[tokio::test]
     async fn a_failing_accept_pauses_before_every_retry() {
-        let fail = || Err(Error::new(ErrorKind::Other, "too many open files"));
+        let fail = || Err(Error::other("too many open files"));
         let mut script: VecDeque<std::io::Result<u32>> =
             VecDeque::from([fail(), fail(), fail(), Ok(1), fail(), Ok(2), Ok(3)]);
         let (mut pauses, mut served) = (Vec::new(), Vec::new());
