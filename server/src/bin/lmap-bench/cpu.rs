@@ -1,0 +1,105 @@
+//! The CPU a benchmark runs on, and the official planner's latency measured on it.
+
+/// The CPU this runs on: `/proc/cpuinfo`'s model name and its AMX / AVX-512 flags.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct CpuId {
+    pub(crate) model: String,
+    pub(crate) amx_bf16: bool,
+    pub(crate) avx512_bf16: bool,
+    pub(crate) avx512f: bool,
+}
+
+impl CpuId {
+    pub(crate) fn read() -> CpuId {
+        let text = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let field = |name: &str| {
+            text.lines()
+                .find(|l| l.starts_with(name))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+                .unwrap_or_default()
+        };
+        let flags = field("flags");
+        let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+        CpuId {
+            model: field("model name"),
+            amx_bf16: has("amx_bf16"),
+            avx512_bf16: has("avx512_bf16"),
+            avx512f: has("avx512f"),
+        }
+    }
+
+    pub(crate) fn describe(&self) -> String {
+        let mut flags = Vec::new();
+        for (on, name) in [
+            (self.amx_bf16, "amx_bf16"),
+            (self.avx512_bf16, "avx512_bf16"),
+            (self.avx512f, "avx512f"),
+        ] {
+            if on {
+                flags.push(name);
+            }
+        }
+        let flags = if flags.is_empty() {
+            "no AVX-512".to_string()
+        } else {
+            flags.join(" ")
+        };
+        format!("{} ({flags})", self.model)
+    }
+}
+
+/// The official planner's median decision latency measured on one CPU (docs/official-reference.md).
+pub(crate) struct OfficialReference {
+    /// How the docs name the CPU.
+    pub(crate) cpu: &'static str,
+    /// Whether a CPU is the one it was measured on.
+    pub(crate) matches: fn(&CpuId) -> bool,
+    /// Seconds by (width, depth).
+    pub(crate) latency: &'static [((usize, u32), f64)],
+}
+
+pub(crate) const OFFICIAL_REFERENCES: [OfficialReference; 2] = [
+    OfficialReference {
+        cpu: "Intel Xeon with AVX-512 and AMX",
+        matches: |c| c.amx_bf16,
+        latency: &[
+            ((512, 2), 0.590),
+            ((512, 3), 3.893),
+            ((512, 4), 31.90),
+            ((128, 2), 0.079),
+            ((128, 3), 0.425),
+            ((128, 4), 3.926),
+        ],
+    },
+    OfficialReference {
+        cpu: "Intel(R) Xeon(R) Processor @ 2.00GHz, AVX-512F, no AMX",
+        matches: |c| {
+            c.model == "Intel(R) Xeon(R) Processor @ 2.00GHz" && !c.amx_bf16 && !c.avx512_bf16
+        },
+        latency: &[
+            ((128, 2), 0.192),
+            ((128, 3), 0.870),
+            ((128, 4), 6.64),
+            ((512, 3), 5.28),
+        ],
+    },
+];
+
+/// The reference measured on this CPU, if there is one.
+pub(crate) fn official_reference(cpu: &CpuId) -> Option<&'static OfficialReference> {
+    OFFICIAL_REFERENCES.iter().find(|r| (r.matches)(cpu))
+}
+
+/// Median decision latency of the official planner on this CPU, seconds, by (width, depth).
+pub(crate) fn official_latency(
+    reference: Option<&OfficialReference>,
+    width: usize,
+    depth: u32,
+) -> Option<f64> {
+    reference?
+        .latency
+        .iter()
+        .find(|(k, _)| *k == (width, depth))
+        .map(|(_, s)| *s)
+}
