@@ -23,7 +23,7 @@ use tch::Kind;
 pub use lmap_planner::DecodedBatch;
 
 use crate::checkpoint::Checkpoint;
-use crate::engine::{Cache, FusedDecoder, FusedPrior};
+use crate::engine::{keep_freed_memory, Cache, FusedDecoder, FusedPrior};
 use crate::ModelError;
 
 /// Numeric precision of inference.
@@ -149,23 +149,6 @@ fn pick<T: Copy>(src: &[T], width: usize, index: &[usize]) -> Vec<T> {
         out.extend_from_slice(&src[i * width..(i + 1) * width]);
     }
     out
-}
-
-/// Keeps freed memory in the process's heap instead of returning it to the system: a pass
-/// allocates and frees row buffers of hundreds of kilobytes, which glibc would otherwise map
-/// and unmap each time, paying a page fault per 4 KiB page (measured: 14× fewer faults and a
-/// fifth off a pass). Process-wide and idempotent; the heap keeps its high-water mark.
-fn keep_freed_memory() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        #[cfg(all(target_os = "linux", target_env = "gnu"))]
-        // SAFETY: mallopt only changes allocator parameters.
-        unsafe {
-            libc::mallopt(libc::M_MMAP_THRESHOLD, 64 << 20);
-            libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
-            libc::mallopt(libc::M_TOP_PAD, 16 << 20);
-        }
-    });
 }
 
 impl InferenceModel {

@@ -3,7 +3,7 @@
 //! The planner asks for position 0 or 1 of a window, tens to hundreds of rows at a time. Run as
 //! libtorch tensor operations, a block step is some twenty kernels on small tensors, and their
 //! fixed costs (dispatch, allocation, a matrix-library plan per call, a per-row, per-head product
-//! inside the attention kernel) cost more than the matrix work itself (issue #7's profile). Here
+//! inside the attention kernel) cost more than the matrix work itself (as profiled). Here
 //! the matrix products are MKL's BLAS calls (bf16 with f32 results on AMX, or fp32), writing
 //! into and accumulating onto the row buffers directly; layer norms, GELU, softmax, attention
 //! over the window's two positions and embeddings are loops over the rows that write the next
@@ -29,6 +29,8 @@ use crate::vqvae::VqVae;
 
 mod blas;
 mod kernels;
+
+pub(crate) use blas::keep_freed_memory;
 
 use kernels::{add_rows, dot, embed, gelu_rows, softmax_rows, Bf16, Elem, Input};
 
