@@ -2,6 +2,12 @@
 //!
 //! The loader trusts nothing: the manifest is validated field by field, and the tensors are
 //! checked against the networks the manifest describes; the first mismatch is reported by name.
+//!
+//! Every file is written atomically ([`write_atomic`]: a `.NAME.partial` file in the same
+//! directory, fsync, rename, fsync of the directory), and the manifest is written last, recording
+//! the SHA-256 of each weight file it names ([`Manifest::files`]). A process killed at any point
+//! therefore leaves every file under its final name complete, and a weight file that a later,
+//! interrupted checkpoint replaced before its manifest is caught by its digest.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -21,8 +27,14 @@ pub const FORMAT_VERSION: u32 = 1;
 pub const VQVAE_FILE: &str = "vqvae.safetensors";
 pub const PRIOR_FILE: &str = "prior.safetensors";
 pub const MANIFEST_FILE: &str = "manifest.json";
-/// Optimizer moments for resuming training; not needed to serve, not shipped.
+/// The training state for resuming (latest weights, optimizer moments, best weights, progress);
+/// not needed to serve, not shipped.
 pub const TRAIN_STATE_DIR: &str = "train-state";
+/// One JSON object per logged training step, appended across resumes.
+pub const METRICS_FILE: &str = "metrics.jsonl";
+/// Suffix of the temporary file an atomic write renames into place; one left behind is an
+/// interrupted write, never read.
+pub const PARTIAL_SUFFIX: &str = ".partial";
 
 /// How one network was trained.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -37,6 +49,50 @@ pub struct TrainingRecord {
     pub final_losses: BTreeMap<String, f64>,
     pub tokens_per_second: f64,
     pub wall_seconds: f64,
+}
+
+/// The whole trajectories held out from training (chosen by a seeded shuffle).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SplitRecord {
+    /// Requested fraction of the trajectories.
+    pub fraction: f64,
+    /// Seed of the shuffle that picked them.
+    pub seed: u64,
+    /// Trajectories held out, of all trajectories in the dataset.
+    pub trajectories: usize,
+    pub total_trajectories: usize,
+    /// Windows of the held-out trajectories (never in a training batch), of all windows.
+    pub windows: usize,
+    pub total_windows: usize,
+}
+
+/// The validation losses of one evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub step: u64,
+    pub losses: BTreeMap<String, f64>,
+}
+
+/// Validation of one network: its split, and the evaluation whose weights are served.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ValidationRecord {
+    pub split: SplitRecord,
+    /// The validation loss that selects the served weights (`total` for the VQ-VAE,
+    /// `cross_entropy` for the prior).
+    pub metric: String,
+    pub eval_every: u64,
+    /// The evaluation with the lowest `metric`: the weights file holds that step's weights.
+    /// `None` until the first evaluation (the latest weights are served until then).
+    pub best: Option<Evaluation>,
+    /// The most recent evaluation.
+    pub last: Option<Evaluation>,
+}
+
+/// What the manifest knows of a weight file it names: the file must have exactly these bytes.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileRecord {
+    pub sha256: String,
+    pub bytes: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -56,6 +112,15 @@ pub struct Manifest {
     /// Precision the server runs this checkpoint at unless told otherwise.
     #[serde(default)]
     pub precision: crate::inference::Precision,
+    /// Validation of the VQ-VAE (absent when trained without a validation split).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vqvae_validation: Option<ValidationRecord>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior_validation: Option<ValidationRecord>,
+    /// Digest of each weight file, written with them (checked on load). Manifests written before
+    /// this field (the shipped zoo) have none, and their files are checked by content only.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub files: BTreeMap<String, FileRecord>,
 }
 
 impl Manifest {
@@ -78,6 +143,9 @@ impl Manifest {
             prior: None,
             notes: String::new(),
             precision: Default::default(),
+            vqvae_validation: None,
+            prior_validation: None,
+            files: BTreeMap::new(),
         }
     }
 
@@ -114,7 +182,25 @@ impl Manifest {
                 s.tokens_per_window, self.env.tokens_per_window
             ));
         }
+        for (name, f) in &self.files {
+            if name != VQVAE_FILE && name != PRIOR_FILE {
+                return bad(format!("files.{name}: not a weight file of a checkpoint"));
+            }
+            if !f.sha256.starts_with("sha256:") {
+                return bad(format!(
+                    "files.{name}.sha256: {:?} is not a sha256 digest",
+                    f.sha256
+                ));
+            }
+        }
         self.normalization.validate(s.obs_dim, s.act_dim)
+    }
+
+    /// Records `dir/name`'s digest, after it was written and before the manifest is.
+    pub fn record_file(&mut self, dir: &Path, name: &str) -> Result<(), ModelError> {
+        let record = file_record(&dir.join(name))?;
+        self.files.insert(name.to_string(), record);
+        Ok(())
     }
 }
 
@@ -137,16 +223,119 @@ impl std::fmt::Debug for Checkpoint {
     }
 }
 
-/// Writes named tensors; safetensors wants them contiguous and on the CPU.
-pub fn save_tensors(vs: &nn::VarStore, path: &Path) -> Result<(), ModelError> {
-    let mut named: Vec<(String, Tensor)> = vs
-        .variables()
-        .into_iter()
-        .map(|(k, v)| (k, v.to_device(Device::Cpu).contiguous()))
+/// The temporary name an atomic write of `path` goes through: `.NAME.partial` beside it.
+pub fn partial_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{name}{PARTIAL_SUFFIX}"))
+}
+
+fn io_err(path: &Path, what: &str, e: impl std::fmt::Display) -> ModelError {
+    ModelError::Io(format!("{}: {what}: {e}", path.display()))
+}
+
+/// Writes `path` atomically: `write` fills the temporary file beside it, which is then synced
+/// and renamed over `path`, and the directory synced. A process killed at any point leaves
+/// either the old file or the new one under `path`, never a mix (a `.NAME.partial` may be
+/// left behind; nothing reads it).
+pub fn write_atomic(
+    path: &Path,
+    write: impl FnOnce(&Path) -> Result<(), ModelError>,
+) -> Result<(), ModelError> {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&dir).map_err(|e| io_err(&dir, "cannot create", e))?;
+    let tmp = partial_path(path);
+    write(&tmp)?;
+    std::fs::File::open(&tmp)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| io_err(&tmp, "cannot sync", e))?;
+    std::fs::rename(&tmp, path).map_err(|e| io_err(path, "cannot rename into place", e))?;
+    // The rename is durable once the directory entry is.
+    std::fs::File::open(&dir)
+        .and_then(|d| d.sync_all())
+        .map_err(|e| io_err(&dir, "cannot sync", e))
+}
+
+/// Writes bytes atomically (see [`write_atomic`]).
+pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
+    write_atomic(path, |tmp| {
+        std::fs::write(tmp, bytes).map_err(|e| io_err(tmp, "cannot write", e))
+    })
+}
+
+/// Writes named tensors atomically as safetensors (sorted by name; CPU, contiguous).
+pub fn write_named_tensors(named: &[(String, Tensor)], path: &Path) -> Result<(), ModelError> {
+    let mut named: Vec<(String, Tensor)> = named
+        .iter()
+        .map(|(k, v)| (k.clone(), v.to_device(Device::Cpu).contiguous()))
         .collect();
     named.sort_by(|a, b| a.0.cmp(&b.0));
-    Tensor::write_safetensors(&named, path)
-        .map_err(|e| ModelError::Io(format!("{}: cannot write weights: {e}", path.display())))
+    write_atomic(path, |tmp| {
+        Tensor::write_safetensors(&named, tmp)
+            .map_err(|e| ModelError::Io(format!("{}: cannot write weights: {e}", path.display())))
+    })
+}
+
+/// Writes a VarStore's tensors atomically; safetensors wants them contiguous and on the CPU.
+pub fn save_tensors(vs: &nn::VarStore, path: &Path) -> Result<(), ModelError> {
+    let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    write_named_tensors(&named, path)
+}
+
+/// SHA-256 and size of a file.
+pub fn file_record(path: &Path) -> Result<FileRecord, ModelError> {
+    let bytes = std::fs::read(path).map_err(|e| io_err(path, "cannot read", e))?;
+    Ok(FileRecord {
+        sha256: format!("sha256:{:x}", Sha256::digest(&bytes)),
+        bytes: bytes.len() as u64,
+    })
+}
+
+/// Temporary files of interrupted writes (`.NAME.partial`) in a checkpoint directory and its
+/// `train-state/`.
+pub fn partial_files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for d in [dir.to_path_buf(), dir.join(TRAIN_STATE_DIR)] {
+        let Ok(entries) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with('.') && name.ends_with(PARTIAL_SUFFIX) {
+                out.push(e.path());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// Checks that `dir/name` has the bytes the manifest recorded for it (when it recorded any).
+pub fn verify_file(dir: &Path, manifest: &Manifest, name: &str) -> Result<(), ModelError> {
+    let path = dir.join(name);
+    if !path.exists() {
+        return Err(ModelError::Checkpoint(format!(
+            "{name}: missing (the manifest records a trained network but its weights are absent)"
+        )));
+    }
+    let Some(want) = manifest.files.get(name) else {
+        return Ok(());
+    };
+    let got = file_record(&path)?;
+    if &got != want {
+        return Err(ModelError::Checkpoint(format!(
+            "{name}: its contents ({}, {} bytes) are not the ones {MANIFEST_FILE} records ({}, {} bytes): \
+             a checkpoint was interrupted after writing the weights and before its manifest; \
+             run the same training command again to complete it",
+            got.sha256, got.bytes, want.sha256, want.bytes
+        )));
+    }
+    Ok(())
 }
 
 /// Loads a weight file into a VarStore whose variables are already created, checking that the
@@ -156,47 +345,86 @@ pub fn load_tensors(vs: &mut nn::VarStore, path: &Path) -> Result<(), ModelError
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
+    let loaded = read_named_tensors(path, "weight file")?;
+    copy_named(vs, &loaded, "", &file, true)
+}
+
+/// Reads every tensor of a safetensors file; a truncated or corrupt file is named.
+pub fn read_named_tensors(path: &Path, what: &str) -> Result<BTreeMap<String, Tensor>, ModelError> {
+    let mut file = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    if path
+        .parent()
+        .and_then(|p| p.file_name())
+        .is_some_and(|d| d == TRAIN_STATE_DIR)
+    {
+        file = format!("{TRAIN_STATE_DIR}/{file}");
+    }
+    if !path.exists() {
+        return Err(ModelError::Checkpoint(format!("{file}: missing {what}")));
+    }
     let loaded = Tensor::read_safetensors(path).map_err(|e| {
         ModelError::Checkpoint(format!(
-            "{file}: unreadable weight file (truncated or corrupt?): {e}"
+            "{file}: unreadable {what} (truncated or corrupt?): {e}"
         ))
     })?;
-    let mut loaded: BTreeMap<String, Tensor> = loaded.into_iter().collect();
+    Ok(loaded.into_iter().collect())
+}
+
+/// Copies the tensors named `prefix + variable` of `loaded` into the VarStore's variables,
+/// checking presence, shape, kind and finiteness; with `exact`, a tensor under `prefix` that is
+/// no variable is an error too. `file` names the source in errors.
+pub fn copy_named(
+    vs: &mut nn::VarStore,
+    loaded: &BTreeMap<String, Tensor>,
+    prefix: &str,
+    file: &str,
+    exact: bool,
+) -> Result<(), ModelError> {
     let expected = vs.variables();
     let mut names: Vec<&String> = expected.keys().collect();
     names.sort();
     for name in names {
         let target = &expected[name];
-        let Some(t) = loaded.remove(name) else {
+        let key = format!("{prefix}{name}");
+        let Some(t) = loaded.get(&key) else {
             return Err(ModelError::Checkpoint(format!(
-                "{file}: tensor {name} is missing"
+                "{file}: tensor {key} is missing"
             )));
         };
         if t.size() != target.size() {
             return Err(ModelError::Checkpoint(format!(
-                "{file}: tensor {name} has shape {:?}, the manifest's model needs {:?}",
+                "{file}: tensor {key} has shape {:?}, the manifest's model needs {:?}",
                 t.size(),
                 target.size()
             )));
         }
         if t.kind() != Kind::Float {
             return Err(ModelError::Checkpoint(format!(
-                "{file}: tensor {name} is {:?}, expected float32",
+                "{file}: tensor {key} is {:?}, expected float32",
                 t.kind()
             )));
         }
         let finite = t.isfinite().all().int64_value(&[]) == 1;
         if !finite {
             return Err(ModelError::Checkpoint(format!(
-                "{file}: tensor {name} contains NaN or Inf"
+                "{file}: tensor {key} contains NaN or Inf"
             )));
         }
         tch::no_grad(|| target.shallow_clone().copy_(&t.to_device(target.device())));
     }
-    if let Some(extra) = loaded.keys().next() {
-        return Err(ModelError::Checkpoint(format!(
-            "{file}: unexpected tensor {extra} (not in the manifest's model)"
-        )));
+    if exact {
+        let extra = loaded.keys().find(|k| {
+            k.strip_prefix(prefix)
+                .is_some_and(|name| !expected.contains_key(name))
+        });
+        if let Some(extra) = extra {
+            return Err(ModelError::Checkpoint(format!(
+                "{file}: unexpected tensor {extra} (not in the manifest's model)"
+            )));
+        }
     }
     Ok(())
 }
@@ -211,12 +439,11 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, ModelError> {
     Ok(manifest)
 }
 
+/// Writes the manifest atomically. Write it after the weight files it names (their digests
+/// recorded with [`Manifest::record_file`]): then it never names weights that are incomplete.
 pub fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<(), ModelError> {
-    std::fs::create_dir_all(dir).map_err(|e| ModelError::Io(format!("{}: {e}", dir.display())))?;
     let text = serde_json::to_string_pretty(manifest).map_err(|e| ModelError::Io(e.to_string()))?;
-    let path = dir.join(MANIFEST_FILE);
-    std::fs::write(&path, text + "\n")
-        .map_err(|e| ModelError::Io(format!("{}: {e}", path.display())))
+    write_bytes_atomic(&dir.join(MANIFEST_FILE), (text + "\n").as_bytes())
 }
 
 /// Builds the VQ-VAE the manifest describes, in a fresh VarStore.
@@ -246,6 +473,8 @@ impl Checkpoint {
                 "prior: the manifest records no trained prior".into(),
             ));
         }
+        verify_file(dir, &manifest, VQVAE_FILE)?;
+        verify_file(dir, &manifest, PRIOR_FILE)?;
         let (mut vqvae_vs, vqvae) = new_vqvae(&manifest, device);
         load_tensors(&mut vqvae_vs, &dir.join(VQVAE_FILE))?;
         let (mut prior_vs, prior) = new_prior(&manifest, device);
@@ -276,10 +505,15 @@ impl Checkpoint {
         })
     }
 
+    /// Writes the checkpoint to `dir`: both weight files, then the manifest with their digests
+    /// (each atomically; a killed save leaves no manifest naming weights that are not complete).
     pub fn save(&self, dir: &Path) -> Result<(), ModelError> {
-        write_manifest(dir, &self.manifest)?;
+        let mut manifest = self.manifest.clone();
         save_tensors(&self.vqvae_vs, &dir.join(VQVAE_FILE))?;
-        save_tensors(&self.prior_vs, &dir.join(PRIOR_FILE))
+        save_tensors(&self.prior_vs, &dir.join(PRIOR_FILE))?;
+        manifest.record_file(dir, VQVAE_FILE)?;
+        manifest.record_file(dir, PRIOR_FILE)?;
+        write_manifest(dir, &manifest)
     }
 
     /// SHA-256 over the manifest and both weight files: the identity a server reports.
