@@ -7,6 +7,8 @@
 
 use std::path::Path;
 
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
 use sha2::{Digest, Sha256};
 
 use crate::config::{EnvConfig, TokenShape};
@@ -375,6 +377,21 @@ pub struct TokenDataset {
     valid: Vec<bool>,
     /// Row index of every window start (stride 1 over every real step).
     starts: Vec<usize>,
+    /// The windows of each trajectory, in file order (contiguous: window `w` starts at step `w`
+    /// of the file).
+    trajectory_windows: Vec<std::ops::Range<usize>>,
+}
+
+/// A dataset's windows split by whole trajectories into training and validation windows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Split {
+    /// Windows that training batches are drawn from, ascending.
+    pub train: Vec<usize>,
+    /// Windows of the held-out trajectories, ascending (empty when nothing is held out).
+    pub validation: Vec<usize>,
+    /// Indices (file order) of the held-out trajectories, ascending.
+    pub validation_trajectories: Vec<usize>,
+    pub total_trajectories: usize,
 }
 
 /// Discounted returns-to-go of each trajectory of raw rewards, after the terminal penalty.
@@ -433,7 +450,9 @@ impl TokenDataset {
         let mut rows = Vec::with_capacity((data.len() + pad * trajectories.len()) * width);
         let mut valid = Vec::new();
         let mut starts = Vec::with_capacity(data.len());
+        let mut trajectory_windows = Vec::with_capacity(trajectories.len());
         for traj in trajectories {
+            trajectory_windows.push(starts.len()..starts.len() + traj.len());
             for i in traj {
                 starts.push(valid.len());
                 valid.push(true);
@@ -455,6 +474,58 @@ impl TokenDataset {
             rows,
             valid,
             starts,
+            trajectory_windows,
+        })
+    }
+
+    /// The windows of each trajectory (file order).
+    pub fn trajectory_windows(&self) -> &[std::ops::Range<usize>] {
+        &self.trajectory_windows
+    }
+
+    /// Holds out whole trajectories for validation: a shuffle seeded by `seed` picks
+    /// round(`fraction` × trajectories) of them, at least one when `fraction` > 0 and never all.
+    /// `fraction` = 0 holds out nothing. A window never straddles two trajectories, so no
+    /// validation step is ever seen in training.
+    pub fn split(&self, fraction: f64, seed: u64) -> Result<Split, ModelError> {
+        if !(fraction.is_finite() && (0.0..1.0).contains(&fraction)) {
+            return Err(ModelError::Config(format!(
+                "val_fraction: {fraction}, expected a number in [0, 1)"
+            )));
+        }
+        let n = self.trajectory_windows.len();
+        let mut held: Vec<usize> = Vec::new();
+        if fraction > 0.0 {
+            if n < 2 {
+                return Err(ModelError::Dataset(format!(
+                    "val_fraction: the dataset has {n} trajectory, none to spare for validation \
+                     (use 0 to train without one)"
+                )));
+            }
+            let k = ((fraction * n as f64).round() as usize).clamp(1, n - 1);
+            let mut order: Vec<usize> = (0..n).collect();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_5B11_7000_0001);
+            order.shuffle(&mut rng);
+            held = order[..k].to_vec();
+            held.sort_unstable();
+        }
+        let mut is_held = vec![false; n];
+        for &t in &held {
+            is_held[t] = true;
+        }
+        let (mut train, mut validation) = (Vec::new(), Vec::new());
+        for (t, windows) in self.trajectory_windows.iter().enumerate() {
+            if is_held[t] {
+                validation.extend(windows.clone());
+            } else {
+                train.extend(windows.clone());
+            }
+        }
+        Ok(Split {
+            train,
+            validation,
+            validation_trajectories: held,
+            total_trajectories: n,
         })
     }
 
