@@ -1,20 +1,41 @@
 //! Training of the VQ-VAE and the prior: seeded, resumable from their own checkpoint directory,
 //! with a progress bar showing the loss terms, codebook usage and tokens/s.
+//!
+//! A checkpoint directory while training:
+//!
+//! ```text
+//! manifest.json                  written last at every checkpoint; records the digest of each weight file
+//! vqvae.safetensors              served weights: those of the best validation loss (the latest without
+//! prior.safetensors              a validation split)
+//! metrics.jsonl                  one JSON object per logged step ([`MetricsLine`]), appended across resumes
+//! train-state/vqvae.safetensors  everything a resume needs, in one file: latest weights (`param.*`),
+//! train-state/prior.safetensors  optimizer moments (`m.*`, `v.*`, `step`), best weights (`best.*`), and
+//!                                the progress as JSON (`meta`)
+//! ```
+//!
+//! A checkpoint writes, each atomically, the state file, then the served weights, then the
+//! manifest. Killed anywhere, the directory resumes: the state file is always whole (the old one
+//! or the new one), and a state newer than the manifest is committed again on resume.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::checkpoint::{
-    load_tensors, new_prior, new_vqvae, read_manifest, save_tensors, write_manifest, Manifest,
-    TrainingRecord, PRIOR_FILE, TRAIN_STATE_DIR, VQVAE_FILE,
+    copy_named, file_record, load_tensors, new_prior, new_vqvae, partial_files, read_manifest,
+    read_named_tensors, save_tensors, verify_file, write_bytes_atomic, write_manifest,
+    write_named_tensors, Evaluation, Manifest, SplitRecord, TrainingRecord, ValidationRecord,
+    MANIFEST_FILE, METRICS_FILE, PRIOR_FILE, TRAIN_STATE_DIR, VQVAE_FILE,
 };
-use crate::dataset::TokenDataset;
+use crate::config::{ModelConfig, TokenShape};
+use crate::dataset::{Split, TokenDataset};
 use crate::ModelError;
 
 /// Optimizer and loop settings (ALGORITHM §2 defaults).
@@ -32,6 +53,20 @@ pub struct TrainConfig {
     /// Steps between checkpoint writes (the last step is always written).
     pub checkpoint_every: u64,
     pub progress: bool,
+    /// Fraction of the trajectories held out for validation (0 holds out none). The prior uses
+    /// the VQ-VAE's split when the VQ-VAE had one.
+    #[serde(default = "default_val_fraction")]
+    pub val_fraction: f64,
+    /// Steps between validation evaluations (the last step is always evaluated).
+    #[serde(default = "default_eval_every")]
+    pub eval_every: u64,
+}
+
+fn default_val_fraction() -> f64 {
+    0.05
+}
+fn default_eval_every() -> u64 {
+    500
 }
 
 impl Default for TrainConfig {
@@ -47,6 +82,8 @@ impl Default for TrainConfig {
             seed: 0,
             checkpoint_every: 1_000,
             progress: true,
+            val_fraction: default_val_fraction(),
+            eval_every: default_eval_every(),
         }
     }
 }
@@ -136,44 +173,54 @@ impl AdamW {
         })
     }
 
-    pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+    /// The optimizer state as named tensors: `m.NAME`, `v.NAME` and `step`.
+    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
         let mut named: Vec<(String, Tensor)> = Vec::new();
         for (i, n) in self.names.iter().enumerate() {
             named.push((format!("m.{n}"), self.m[i].to_device(Device::Cpu)));
             named.push((format!("v.{n}"), self.v[i].to_device(Device::Cpu)));
         }
         named.push(("step".into(), Tensor::from_slice(&[self.step as i64])));
-        Tensor::write_safetensors(&named, path)
-            .map_err(|e| ModelError::Io(format!("{}: {e}", path.display())))
+        named
     }
 
-    pub fn load(&mut self, path: &Path) -> Result<(), ModelError> {
-        let loaded: BTreeMap<String, Tensor> = Tensor::read_safetensors(path)
-            .map_err(|e| {
-                ModelError::Checkpoint(format!(
-                    "{}: unreadable optimizer state: {e}",
-                    path.display()
-                ))
-            })?
-            .into_iter()
-            .collect();
+    /// Restores the state of [`AdamW::state_tensors`]; `file` names the source in errors.
+    pub fn load_state(
+        &mut self,
+        loaded: &BTreeMap<String, Tensor>,
+        file: &str,
+    ) -> Result<(), ModelError> {
         for (i, n) in self.names.iter().enumerate() {
             for (prefix, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
                 let key = format!("{prefix}.{n}");
                 let t = loaded.get(&key).ok_or_else(|| {
-                    ModelError::Checkpoint(format!(
-                        "{}: optimizer state lacks {key}",
-                        path.display()
-                    ))
+                    ModelError::Checkpoint(format!("{file}: optimizer state lacks {key}"))
                 })?;
+                if t.size() != slot.size() {
+                    return Err(ModelError::Checkpoint(format!(
+                        "{file}: optimizer state {key} has shape {:?}, the model needs {:?}",
+                        t.size(),
+                        slot.size()
+                    )));
+                }
                 tch::no_grad(|| slot.copy_(t));
             }
         }
         let step = loaded
             .get("step")
-            .ok_or_else(|| ModelError::Checkpoint("optimizer state lacks step".into()))?;
+            .ok_or_else(|| ModelError::Checkpoint(format!("{file}: optimizer state lacks step")))?;
         self.step = step.int64_value(&[0]) as u64;
         Ok(())
+    }
+
+    /// Writes the optimizer state atomically.
+    pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+        write_named_tensors(&self.state_tensors(), path)
+    }
+
+    pub fn load(&mut self, path: &Path) -> Result<(), ModelError> {
+        let loaded = read_named_tensors(path, "optimizer state")?;
+        self.load_state(&loaded, &path.display().to_string())
     }
 }
 
@@ -293,61 +340,685 @@ pub fn eval_vqvae(
     sums
 }
 
-/// Trains (or resumes training of) the VQ-VAE into `dir`, writing the manifest and weights at
-/// every checkpoint. `manifest` describes the model; its `vqvae` record is filled in.
+/// One line of `metrics.jsonl`: a logged training step (every 50 steps, every evaluation and
+/// the last step).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetricsLine {
+    /// `vqvae` or `prior`.
+    pub phase: String,
+    pub step: u64,
+    /// Training tokens per second since this run (or its resumption) started.
+    pub tokens_per_second: f64,
+    /// The loss terms of this step's training batch (what the record's `final_losses` holds).
+    #[serde(deserialize_with = "nan_for_null")]
+    pub train: BTreeMap<String, f64>,
+    /// The validation losses, on the steps they were computed.
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "opt_nan_for_null"
+    )]
+    pub val: Option<BTreeMap<String, f64>>,
+}
+
+/// JSON has no NaN: serde_json writes `null`, read back here as NaN.
+fn nan_for_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<BTreeMap<String, f64>, D::Error> {
+    let m: BTreeMap<String, Option<f64>> = Deserialize::deserialize(d)?;
+    Ok(m.into_iter()
+        .map(|(k, v)| (k, v.unwrap_or(f64::NAN)))
+        .collect())
+}
+
+fn opt_nan_for_null<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> Result<Option<BTreeMap<String, f64>>, D::Error> {
+    let m: Option<BTreeMap<String, Option<f64>>> = Deserialize::deserialize(d)?;
+    Ok(m.map(|m| {
+        m.into_iter()
+            .map(|(k, v)| (k, v.unwrap_or(f64::NAN)))
+            .collect()
+    }))
+}
+
+/// Parses metrics lines. A last line without its newline (an append cut by a kill) is left
+/// out; returns the lines and the length of the text they came from.
+fn parse_metrics(text: &str) -> Result<(Vec<MetricsLine>, usize), ModelError> {
+    let complete = text.rfind('\n').map_or(0, |i| i + 1);
+    let mut out = Vec::new();
+    for (i, line) in text[..complete].lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        out.push(
+            serde_json::from_str(line).map_err(|e| {
+                ModelError::Checkpoint(format!("{METRICS_FILE}: line {}: {e}", i + 1))
+            })?,
+        );
+    }
+    Ok((out, complete))
+}
+
+fn read_text(path: &Path) -> Result<String, ModelError> {
+    match std::fs::read_to_string(path) {
+        Ok(t) => Ok(t),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(String::new()),
+        Err(e) => Err(ModelError::Io(format!("{}: {e}", path.display()))),
+    }
+}
+
+/// The lines of `dir/metrics.jsonl` (none when there is no file). A cut last line is skipped;
+/// any other line that does not parse is an error that names it.
+pub fn read_metrics(dir: &Path) -> Result<Vec<MetricsLine>, ModelError> {
+    Ok(parse_metrics(&read_text(&dir.join(METRICS_FILE))?)?.0)
+}
+
+/// The metrics file of a run, open to append.
+struct MetricsLog {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl MetricsLog {
+    /// Keeps the lines that `keep` accepts (a resumed phase drops its lines past the step it
+    /// resumes from, which a killed run logged after its last checkpoint, so no step appears
+    /// twice) and a cut last line; then opens the file to append.
+    fn open(dir: &Path, keep: impl Fn(&MetricsLine) -> bool) -> Result<Self, ModelError> {
+        let path = dir.join(METRICS_FILE);
+        let text = read_text(&path)?;
+        let (lines, complete) = parse_metrics(&text)?;
+        let kept: Vec<&MetricsLine> = lines.iter().filter(|l| keep(l)).collect();
+        if kept.len() != lines.len() || complete != text.len() {
+            let mut out = String::new();
+            for l in kept {
+                out += &serde_json::to_string(l).map_err(|e| ModelError::Io(e.to_string()))?;
+                out.push('\n');
+            }
+            write_bytes_atomic(&path, out.as_bytes())?;
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| ModelError::Io(format!("{}: {e}", path.display())))?;
+        Ok(Self { file, path })
+    }
+
+    fn append(&mut self, line: &MetricsLine) -> Result<(), ModelError> {
+        let mut text = serde_json::to_string(line).map_err(|e| ModelError::Io(e.to_string()))?;
+        text.push('\n');
+        // One write per line: a kill cuts at most the last line, which readers skip.
+        self.file
+            .write_all(text.as_bytes())
+            .map_err(|e| ModelError::Io(format!("{}: {e}", self.path.display())))
+    }
+
+    fn sync(&self) -> Result<(), ModelError> {
+        self.file
+            .sync_data()
+            .map_err(|e| ModelError::Io(format!("{}: {e}", self.path.display())))
+    }
+}
+
+/// The progress of a phase, stored as JSON inside its state file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StateMeta {
+    phase: String,
+    /// Optimizer steps taken; the state's weights are those after this step.
+    step: u64,
+    shape: TokenShape,
+    model: ModelConfig,
+    /// The record the manifest gets at this step.
+    record: TrainingRecord,
+    validation: Option<ValidationRecord>,
+    /// Codebook restarts so far (VQ-VAE).
+    restarted_codes: i64,
+    /// Digest of the VQ-VAE weights whose codes the prior trains on.
+    vqvae_sha256: Option<String>,
+}
+
+/// `train-state/PHASE.safetensors`: the one file a resume reads.
+pub fn state_path(dir: &Path, phase: &str) -> PathBuf {
+    dir.join(TRAIN_STATE_DIR)
+        .join(format!("{phase}.safetensors"))
+}
+
+/// The optimizer file of checkpoints written before the state file existed (resumable, once).
+fn legacy_optim_path(dir: &Path, phase: &str) -> PathBuf {
+    dir.join(TRAIN_STATE_DIR)
+        .join(format!("{phase}.optim.safetensors"))
+}
+
+fn relative(dir: &Path, path: &Path) -> String {
+    path.strip_prefix(dir).unwrap_or(path).display().to_string()
+}
+
+fn write_state(
+    path: &Path,
+    vs: &nn::VarStore,
+    opt: &AdamW,
+    best: Option<&[(String, Tensor)]>,
+    meta: &StateMeta,
+) -> Result<(), ModelError> {
+    let mut named: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .map(|(k, v)| (format!("param.{k}"), v))
+        .collect();
+    named.extend(opt.state_tensors());
+    if let Some(best) = best {
+        named.extend(
+            best.iter()
+                .map(|(k, v)| (format!("best.{k}"), v.shallow_clone())),
+        );
+    }
+    let json = serde_json::to_vec(meta).map_err(|e| ModelError::Io(e.to_string()))?;
+    named.push(("meta".into(), Tensor::from_slice(&json)));
+    write_named_tensors(&named, path)
+}
+
+fn read_meta(loaded: &mut BTreeMap<String, Tensor>, file: &str) -> Result<StateMeta, ModelError> {
+    let meta = loaded
+        .remove("meta")
+        .ok_or_else(|| ModelError::Checkpoint(format!("{file}: lacks its meta record")))?;
+    let bytes = Vec::<u8>::try_from(&meta)
+        .map_err(|e| ModelError::Checkpoint(format!("{file}: unreadable meta record: {e}")))?;
+    serde_json::from_slice(&bytes)
+        .map_err(|e| ModelError::Checkpoint(format!("{file}: unreadable meta record: {e}")))
+}
+
+/// The step a phase's state file would resume from (`None` without one). Reads the whole file.
+pub fn state_step(dir: &Path, phase: &str) -> Result<Option<u64>, ModelError> {
+    let path = state_path(dir, phase);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let file = relative(dir, &path);
+    let mut loaded = read_named_tensors(&path, "training state")?;
+    Ok(Some(read_meta(&mut loaded, &file)?.step))
+}
+
+/// A deep copy of every variable (the weights of the best evaluation so far).
+fn snapshot(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+    let mut named: Vec<(String, Tensor)> = tch::no_grad(|| {
+        vs.variables()
+            .into_iter()
+            .map(|(k, v)| (k, v.detach().to_device(Device::Cpu).copy()))
+            .collect()
+    });
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named
+}
+
+/// What a phase shares between the VQ-VAE and the prior: resuming, the validation record and
+/// the weights it selects, metrics, and checkpoints.
+struct Run<'a> {
+    phase: &'static str,
+    weights: &'static str,
+    dir: &'a Path,
+    manifest: Manifest,
+    meta: StateMeta,
+    /// Weights of the best evaluation; `None` until the first one (the latest weights are served).
+    best: Option<Vec<(String, Tensor)>>,
+    /// The served weight file does not hold `best` yet.
+    best_dirty: bool,
+    /// The step the manifest records for this phase.
+    committed: Option<u64>,
+    /// The split a resumed run holds out, (fraction, seed); `None` for a fresh run.
+    resumed_split: Option<(f64, u64)>,
+    metrics: MetricsLog,
+    progress: Progress,
+}
+
+impl<'a> Run<'a> {
+    /// Resumes `phase` in `dir` into `vs` and `opt` from its state file, or starts it fresh.
+    ///
+    /// Resumable: a state file at the manifest's step, or newer (a checkpoint killed before its
+    /// manifest: committed again at once); leftover `.partial` files (removed). Errors, naming
+    /// the file: a state file that is unreadable, older than the manifest, of another model or
+    /// dataset; a manifest that records training whose state is missing.
+    #[allow(clippy::too_many_arguments)]
+    fn open(
+        phase: &'static str,
+        dir: &'a Path,
+        cfg: &TrainConfig,
+        dataset: &str,
+        digest: &str,
+        manifest: Manifest,
+        vs: &mut nn::VarStore,
+        opt: &mut AdamW,
+        tokens_per_step: f64,
+    ) -> Result<Self, ModelError> {
+        let weights = if phase == "vqvae" {
+            VQVAE_FILE
+        } else {
+            PRIOR_FILE
+        };
+        for p in partial_files(dir) {
+            eprintln!(
+                "note: removing {}: an interrupted write, never read",
+                relative(dir, &p)
+            );
+            std::fs::remove_file(&p)
+                .map_err(|e| ModelError::Io(format!("{}: {e}", p.display())))?;
+        }
+        let committed_record = if phase == "vqvae" {
+            manifest.vqvae.clone()
+        } else {
+            manifest.prior.clone()
+        };
+        let state = state_path(dir, phase);
+        let state_file = relative(dir, &state);
+        let legacy = legacy_optim_path(dir, phase);
+        let fresh_meta = StateMeta {
+            phase: phase.into(),
+            step: 0,
+            shape: manifest.shape,
+            model: manifest.model.clone(),
+            record: TrainingRecord {
+                dataset: dataset.into(),
+                dataset_digest: digest.into(),
+                steps: 0,
+                seed: cfg.seed,
+                batch_size: cfg.batch_size,
+                learning_rate: cfg.learning_rate,
+                final_losses: BTreeMap::new(),
+                tokens_per_second: 0.0,
+                wall_seconds: 0.0,
+            },
+            validation: None,
+            restarted_codes: 0,
+            vqvae_sha256: None,
+        };
+        let mut best = None;
+        let mut resumed_split = None;
+        let meta = if state.exists() {
+            let mut loaded = read_named_tensors(&state, "training state")?;
+            let meta = read_meta(&mut loaded, &state_file)?;
+            if meta.phase != phase || meta.shape != manifest.shape || meta.model != manifest.model {
+                return Err(ModelError::Checkpoint(format!(
+                    "{state_file}: holds a different model; choose another --out to start fresh"
+                )));
+            }
+            if let Some(r) = &committed_record {
+                if r.steps > meta.step {
+                    return Err(ModelError::Checkpoint(format!(
+                        "{state_file}: at step {}, older than the {} {phase} steps {MANIFEST_FILE} \
+                         records: the state to resume them is incomplete; train into a new --out",
+                        meta.step, r.steps
+                    )));
+                }
+            }
+            copy_named(vs, &loaded, "param.", &state_file, true)?;
+            opt.load_state(&loaded, &state_file)?;
+            if opt.step != meta.step {
+                return Err(ModelError::Checkpoint(format!(
+                    "{state_file}: optimizer at step {}, weights at step {}",
+                    opt.step, meta.step
+                )));
+            }
+            if meta.validation.as_ref().is_some_and(|v| v.best.is_some()) {
+                let mut best_vs = if phase == "vqvae" {
+                    new_vqvae(&manifest, Device::Cpu).0
+                } else {
+                    new_prior(&manifest, Device::Cpu).0
+                };
+                copy_named(&mut best_vs, &loaded, "best.", &state_file, true)?;
+                best = Some(snapshot(&best_vs));
+            }
+            resumed_split = Some(
+                meta.validation
+                    .as_ref()
+                    .map_or((0.0, 0), |v| (v.split.fraction, v.split.seed)),
+            );
+            meta
+        } else if let Some(r) = &committed_record {
+            if cfg.steps <= r.steps {
+                // Nothing to train: the committed checkpoint is complete as it is.
+                StateMeta {
+                    step: r.steps,
+                    record: r.clone(),
+                    ..fresh_meta
+                }
+            } else if legacy.exists() {
+                // A checkpoint from before the state file: served weights + optimizer moments.
+                verify_file(dir, &manifest, weights)?;
+                load_tensors(vs, &dir.join(weights))?;
+                opt.load(&legacy)?;
+                if opt.step != r.steps {
+                    return Err(ModelError::Checkpoint(format!(
+                        "{}: optimizer state at step {}, but {MANIFEST_FILE} records {} {phase} \
+                         steps (an interrupted checkpoint); train into a new --out",
+                        relative(dir, &legacy),
+                        opt.step,
+                        r.steps
+                    )));
+                }
+                resumed_split = Some((0.0, 0));
+                StateMeta {
+                    step: r.steps,
+                    record: r.clone(),
+                    ..fresh_meta
+                }
+            } else {
+                return Err(ModelError::Checkpoint(format!(
+                    "{state_file}: missing: {MANIFEST_FILE} records {} {phase} steps, but the \
+                     state to resume them (optimizer moments, latest weights) is gone (a shipped \
+                     checkpoint, or {TRAIN_STATE_DIR}/ was removed); train into a new --out",
+                    r.steps
+                )));
+            }
+        } else {
+            fresh_meta
+        };
+        if meta.step > 0 && meta.record.dataset_digest != digest {
+            return Err(ModelError::Dataset(format!(
+                "data: {dataset} ({digest}) is not the file this {phase} was trained on ({}, {}); \
+                 resume on the same file or train into a new --out",
+                meta.record.dataset, meta.record.dataset_digest
+            )));
+        }
+        let committed = committed_record.map(|r| r.steps);
+        let resumed = meta.step;
+        // Nothing is created in `dir` before the checks above passed.
+        let state_dir = dir.join(TRAIN_STATE_DIR);
+        std::fs::create_dir_all(&state_dir)
+            .map_err(|e| ModelError::Io(format!("{}: {e}", state_dir.display())))?;
+        let metrics = MetricsLog::open(dir, |l| {
+            if resumed == 0 && phase == "vqvae" {
+                false
+            } else {
+                l.phase != phase || l.step <= resumed
+            }
+        })?;
+        Ok(Self {
+            phase,
+            weights,
+            dir,
+            manifest,
+            best_dirty: best.is_some() && committed != Some(meta.step),
+            meta,
+            best,
+            committed,
+            resumed_split,
+            metrics,
+            progress: Progress {
+                start: resumed,
+                began: Instant::now(),
+                tokens_per_step,
+            },
+        })
+    }
+
+    fn start(&self) -> u64 {
+        self.meta.step
+    }
+
+    /// The state is newer than the manifest (a checkpoint killed before its manifest).
+    fn ahead(&self) -> bool {
+        self.meta.step > 0 && self.committed != Some(self.meta.step)
+    }
+
+    /// The split this run must hold out: a resumed run's own, else `inherited` (the prior
+    /// takes the VQ-VAE's), else `fraction` of the trajectories shuffled by `seed`.
+    fn resolve_split(
+        &self,
+        fraction: f64,
+        seed: u64,
+        inherited: Option<&SplitRecord>,
+    ) -> Result<(f64, u64), ModelError> {
+        let (held, seed, whose) = match (self.resumed_split, inherited) {
+            (Some((f, s)), _) => (f, s, "this checkpoint's training state"),
+            (None, Some(s)) => (s.fraction, s.seed, "the VQ-VAE this prior encodes with"),
+            (None, None) => return Ok((fraction, seed)),
+        };
+        if held != fraction {
+            return Err(ModelError::Config(format!(
+                "val_fraction: {fraction}, but {whose} holds out {held} of the trajectories \
+                 (seed {seed}); keep --val-fraction {held}, or train into a new --out"
+            )));
+        }
+        Ok((held, seed))
+    }
+
+    /// Starts (or continues) the validation record of `split`.
+    fn init_validation(
+        &mut self,
+        split: &Split,
+        fraction: f64,
+        seed: u64,
+        metric: &str,
+        eval_every: u64,
+    ) {
+        if split.validation.is_empty() {
+            self.meta.validation = None;
+            return;
+        }
+        let record = SplitRecord {
+            fraction,
+            seed,
+            trajectories: split.validation_trajectories.len(),
+            total_trajectories: split.total_trajectories,
+            windows: split.validation.len(),
+            total_windows: split.train.len() + split.validation.len(),
+        };
+        match &mut self.meta.validation {
+            Some(v) => {
+                v.split = record;
+                v.eval_every = eval_every;
+            }
+            None => {
+                self.meta.validation = Some(ValidationRecord {
+                    split: record,
+                    metric: metric.into(),
+                    eval_every,
+                    best: None,
+                    last: None,
+                })
+            }
+        }
+    }
+
+    /// Records an evaluation; the weights become the best when its metric is the lowest yet.
+    fn observe(&mut self, step: u64, losses: &BTreeMap<String, f64>, vs: &nn::VarStore) {
+        let Some(v) = &mut self.meta.validation else {
+            return;
+        };
+        let loss = losses.get(&v.metric).copied().unwrap_or(f64::NAN);
+        let better = loss.is_finite()
+            && v.best
+                .as_ref()
+                .is_none_or(|b| b.losses.get(&v.metric).is_none_or(|&l| loss < l));
+        let eval = Evaluation {
+            step,
+            losses: losses.clone(),
+        };
+        if better {
+            v.best = Some(eval.clone());
+            self.best = Some(snapshot(vs));
+            self.best_dirty = true;
+        }
+        v.last = Some(eval);
+    }
+
+    fn log(
+        &mut self,
+        step: u64,
+        last: &BTreeMap<String, f64>,
+        val: Option<&BTreeMap<String, f64>>,
+    ) -> Result<(), ModelError> {
+        let rate = (step - self.progress.start) as f64 * self.progress.tokens_per_step
+            / self.progress.began.elapsed().as_secs_f64();
+        self.metrics.append(&MetricsLine {
+            phase: self.phase.into(),
+            step,
+            tokens_per_second: rate,
+            train: last.clone(),
+            val: val.cloned(),
+        })
+    }
+
+    /// Records the step's progress (the state after `step` optimizer steps).
+    fn advance(
+        &mut self,
+        cfg: &TrainConfig,
+        dataset: &str,
+        digest: &str,
+        step: u64,
+        last: &BTreeMap<String, f64>,
+    ) {
+        self.meta.step = step;
+        self.meta.record = self.progress.record(cfg, dataset, digest, step, last);
+    }
+
+    /// One checkpoint, each file atomically: the state file (the commit point for resuming),
+    /// then the served weights (the best evaluation's, or the latest), then the manifest with
+    /// the weights' digest (the commit point for serving).
+    fn commit(&mut self, vs: &nn::VarStore, opt: &AdamW) -> Result<(), ModelError> {
+        self.metrics.sync()?;
+        write_state(
+            &state_path(self.dir, self.phase),
+            vs,
+            opt,
+            self.best.as_deref(),
+            &self.meta,
+        )?;
+        let served = self.dir.join(self.weights);
+        match &self.best {
+            Some(best) if self.best_dirty => write_named_tensors(best, &served)?,
+            Some(_) => {}
+            None => save_tensors(vs, &served)?,
+        }
+        self.best_dirty = false;
+        let record = Some(self.meta.record.clone());
+        let validation = self.meta.validation.clone();
+        if self.phase == "vqvae" {
+            self.manifest.vqvae = record;
+            self.manifest.vqvae_validation = validation;
+        } else {
+            self.manifest.prior = record;
+            self.manifest.prior_validation = validation;
+        }
+        self.manifest.record_file(self.dir, self.weights)?;
+        write_manifest(self.dir, &self.manifest)?;
+        let legacy = legacy_optim_path(self.dir, self.phase);
+        if legacy.exists() {
+            std::fs::remove_file(&legacy)
+                .map_err(|e| ModelError::Io(format!("{}: {e}", legacy.display())))?;
+        }
+        self.committed = Some(self.meta.step);
+        Ok(())
+    }
+}
+
+/// The windows of one step's batch, drawn from the training windows only: a pure function of
+/// (seed, step), so a resumed run draws exactly the batches the uninterrupted run would have
+/// drawn. With every window in `train` (no validation split) these are the batches of
+/// [`batch_indices`].
+pub fn batch_windows(seed: u64, step: u64, batch: usize, train: &[usize]) -> Vec<usize> {
+    batch_indices(seed, step, batch, train.len())
+        .into_iter()
+        .map(|i| train[i])
+        .collect()
+}
+
+fn check_config(cfg: &TrainConfig, data: &TokenDataset) -> Result<(), ModelError> {
+    if cfg.checkpoint_every == 0 || cfg.eval_every == 0 || cfg.batch_size == 0 {
+        return Err(ModelError::Config(
+            "checkpoint_every, eval_every and batch_size must be at least 1".into(),
+        ));
+    }
+    if data.is_empty() {
+        return Err(ModelError::Dataset("the dataset has no windows".into()));
+    }
+    Ok(())
+}
+
+/// Trains (or resumes training of) the VQ-VAE into `dir`, writing the state, the weights and the
+/// manifest at every checkpoint. `manifest` describes the model; its `vqvae` record is filled in.
+/// Batches come from the training windows only; every `eval_every` steps the held-out windows
+/// are evaluated, and the weights of the lowest validation `total` are the ones served.
 pub fn train_vqvae(
     data: &TokenDataset,
     dataset_name: &str,
     dataset_digest: &str,
-    mut manifest: Manifest,
+    manifest: Manifest,
     cfg: &TrainConfig,
     dir: &Path,
 ) -> Result<Manifest, ModelError> {
+    check_config(cfg, data)?;
     let device = Device::Cpu;
-    let state_path = dir.join(TRAIN_STATE_DIR).join("vqvae.optim.safetensors");
-    let (mut vs, mut model) = new_vqvae(&manifest, device);
-    let mut opt = AdamW::new(&vs);
-    if let (Ok(existing), true) = (read_manifest(dir), state_path.exists()) {
-        if existing.vqvae.is_some() {
+    let base = if dir.join(MANIFEST_FILE).exists() {
+        let existing = read_manifest(dir)?;
+        if existing.vqvae.is_some() || state_path(dir, "vqvae").exists() {
             if existing.shape != manifest.shape || existing.model != manifest.model {
                 return Err(ModelError::Checkpoint(format!(
                     "{}: holds a different model; choose another --out to start fresh",
                     dir.display()
                 )));
             }
-            load_tensors(&mut vs, &dir.join(VQVAE_FILE))?;
-            opt.load(&state_path)?;
-            manifest = existing;
+            existing
+        } else {
+            manifest
         }
-    }
-    std::fs::create_dir_all(dir.join(TRAIN_STATE_DIR))
-        .map_err(|e| ModelError::Io(e.to_string()))?;
-    let start = opt.step;
-    let bar = progress_bar(cfg, start, "vqvae");
-    let began = Instant::now();
+    } else {
+        manifest
+    };
+    // Seeded initialization: a fresh run is reproducible from its seed (a resumed one loads it).
+    tch::manual_seed(cfg.seed as i64);
+    let (mut vs, mut model) = new_vqvae(&base, device);
+    let mut opt = AdamW::new(&vs);
     let tokens_per_step = (cfg.batch_size * data.shape.tokens_per_window) as f64;
-    let k = manifest.model.codebook_size as i64;
-    let mut last: BTreeMap<String, f64> = BTreeMap::new();
-    let mut restarted_total = 0;
+    let mut run = Run::open(
+        "vqvae",
+        dir,
+        cfg,
+        dataset_name,
+        dataset_digest,
+        base,
+        &mut vs,
+        &mut opt,
+        tokens_per_step,
+    )?;
+    let (fraction, split_seed) = run.resolve_split(cfg.val_fraction, cfg.seed, None)?;
+    let split = data.split(fraction, split_seed)?;
+    run.init_validation(&split, fraction, split_seed, "total", cfg.eval_every);
+    if run.ahead() {
+        eprintln!(
+            "note: {} is at step {}, newer than {MANIFEST_FILE} (a checkpoint was interrupted): \
+             committing it",
+            relative(dir, &state_path(dir, "vqvae")),
+            run.start()
+        );
+        run.commit(&vs, &opt)?;
+    }
+    let start = run.start();
+    let loss_cfg = run.manifest.loss.clone();
+    let bar = progress_bar(cfg, start, "vqvae");
+    let k = run.manifest.model.codebook_size as i64;
+    let mut last: BTreeMap<String, f64> = run.meta.record.final_losses.clone();
+    let mut restarted_total = run.meta.restarted_codes;
     for step in start..cfg.steps {
         tch::manual_seed((cfg.seed ^ step.wrapping_mul(0x2545_F491_4F6C_DD1D)) as i64);
-        let idx = batch_indices(cfg.seed, step, cfg.batch_size, data.len());
+        let idx = batch_windows(cfg.seed, step, cfg.batch_size, &split.train);
         let (tokens, terminal) = batch_tensors(data, &idx, device);
-        let l = model.losses(&tokens, &terminal, &manifest.loss, true);
+        let l = model.losses(&tokens, &terminal, &loss_cfg, true);
         opt.zero_grad();
         l.total.backward();
         let grad_norm = opt.clip_and_step(cfg);
         restarted_total += l.restarted_codes;
         let done = step + 1;
-        if done % 50 == 0 || done == cfg.steps {
+        let evaluate = !split.validation.is_empty()
+            && (done.is_multiple_of(cfg.eval_every) || done == cfg.steps);
+        if done.is_multiple_of(50) || done == cfg.steps || evaluate {
             let (perplexity, used) = code_usage(&l.codes, k);
             let dead = model
                 .codebook
                 .ema_count
-                .lt(manifest.loss.dead_code_threshold * 10.0)
+                .lt(loss_cfg.dead_code_threshold * 10.0)
                 .sum(Kind::Int64)
                 .int64_value(&[]);
-            let rate = (done - start) as f64 * tokens_per_step / began.elapsed().as_secs_f64();
+            let rate = (done - start) as f64 * tokens_per_step
+                / run.progress.began.elapsed().as_secs_f64();
             last = [
                 ("total", l.total.double_value(&[])),
                 ("reconstruction", l.reconstruction.double_value(&[])),
@@ -366,27 +1037,33 @@ pub fn train_vqvae(
             .into_iter()
             .map(|(k, v)| (k.to_string(), v))
             .collect();
+            let val = if evaluate {
+                let v = eval_vqvae(&mut model, data, &split.validation, &loss_cfg);
+                run.observe(done, &v, &vs);
+                Some(v)
+            } else {
+                None
+            };
+            let val_text = val
+                .as_ref()
+                .map(|v| format!(" | val {:.4} rec {:.4}", v["total"], v["reconstruction"]))
+                .unwrap_or_default();
             bar.set_message(format!(
-                "loss {:.4} rec {:.4} align {:.4} commit {:.4} | ppl {:.1} used {used} dead {dead} | {:.0} tok/s",
+                "loss {:.4} rec {:.4} align {:.4} commit {:.4} | ppl {:.1} used {used} dead {dead} | {:.0} tok/s{val_text}",
                 last["total"], last["reconstruction"], last["alignment"], last["commitment"], perplexity, rate
             ));
+            run.log(done, &last, val.as_ref())?;
         }
         bar.set_position(done);
         log_line(cfg, &bar, "vqvae", done, 250);
-        if done % cfg.checkpoint_every == 0 || done == cfg.steps {
-            let progress = Progress {
-                start,
-                began,
-                tokens_per_step,
-            };
-            manifest.vqvae = Some(progress.record(cfg, dataset_name, dataset_digest, done, &last));
-            save_tensors(&vs, &dir.join(VQVAE_FILE))?;
-            opt.save(&state_path)?;
-            write_manifest(dir, &manifest)?;
+        if done.is_multiple_of(cfg.checkpoint_every) || done == cfg.steps {
+            run.meta.restarted_codes = restarted_total;
+            run.advance(cfg, dataset_name, dataset_digest, done, &last);
+            run.commit(&vs, &opt)?;
         }
     }
     bar.finish();
-    Ok(manifest)
+    Ok(run.manifest)
 }
 
 /// The codes [N, T] the frozen VQ-VAE assigns to every window, and their start states [N, O].
@@ -414,7 +1091,10 @@ pub fn marginal_cross_entropy(codes: &Tensor, k: i64) -> f64 {
     -(&p * (&p + 1e-12).log()).sum(Kind::Float).double_value(&[])
 }
 
-/// Trains (or resumes) the prior of the checkpoint in `dir`, whose VQ-VAE must be trained.
+/// Trains (or resumes) the prior of the checkpoint in `dir`, whose VQ-VAE must be trained, on
+/// the codes the frozen (served) VQ-VAE assigns. It holds out the VQ-VAE's validation
+/// trajectories (or, when the VQ-VAE had none, its own split) and serves the weights of the
+/// lowest validation cross-entropy.
 pub fn train_prior(
     data: &TokenDataset,
     dataset_name: &str,
@@ -422,44 +1102,98 @@ pub fn train_prior(
     cfg: &TrainConfig,
     dir: &Path,
 ) -> Result<Manifest, ModelError> {
+    check_config(cfg, data)?;
     let device = Device::Cpu;
-    let mut manifest = read_manifest(dir)?;
-    if manifest.vqvae.is_none() {
+    let manifest = read_manifest(dir)?;
+    let Some(vq_record) = &manifest.vqvae else {
         return Err(ModelError::Checkpoint(format!(
             "{}: train the VQ-VAE first (no vqvae record)",
             dir.display()
         )));
-    }
+    };
     if manifest.shape != data.shape {
         return Err(ModelError::Dataset(format!(
             "shape: the dataset's tokens {:?} differ from the checkpoint's {:?}",
             data.shape, manifest.shape
         )));
     }
+    if let Some(step) = state_step(dir, "vqvae")? {
+        if step > vq_record.steps {
+            return Err(ModelError::Checkpoint(format!(
+                "{}: the VQ-VAE's state is at step {step}, but {MANIFEST_FILE} records {}: its \
+                 last checkpoint was interrupted; run the vqvae command again to complete it",
+                relative(dir, &state_path(dir, "vqvae")),
+                vq_record.steps
+            )));
+        }
+    }
+    verify_file(dir, &manifest, VQVAE_FILE)?;
+    let vq_sha = file_record(&dir.join(VQVAE_FILE))?.sha256;
     let (mut vq_vs, vqvae) = new_vqvae(&manifest, device);
     load_tensors(&mut vq_vs, &dir.join(VQVAE_FILE))?;
-    let (codes, states) = encode_windows(&vqvae, data);
     let k = manifest.model.codebook_size as i64;
-    let marginal = marginal_cross_entropy(&codes, k);
+    let inherited = manifest.vqvae_validation.as_ref().map(|v| v.split.clone());
 
-    let state_path = dir.join(TRAIN_STATE_DIR).join("prior.optim.safetensors");
+    tch::manual_seed((cfg.seed ^ 0x5052_494F_5200_0000) as i64);
     let (mut vs, prior) = new_prior(&manifest, device);
     let mut opt = AdamW::new(&vs);
-    if manifest.prior.is_some() && state_path.exists() {
-        load_tensors(&mut vs, &dir.join(PRIOR_FILE))?;
-        opt.load(&state_path)?;
-    }
-    std::fs::create_dir_all(dir.join(TRAIN_STATE_DIR))
-        .map_err(|e| ModelError::Io(e.to_string()))?;
-    let start = opt.step;
-    let bar = progress_bar(cfg, start, "prior");
-    let began = Instant::now();
-    let n = codes.size()[0] as usize;
     let tokens_per_step = (cfg.batch_size * data.shape.tokens_per_window) as f64;
-    let mut last: BTreeMap<String, f64> = BTreeMap::new();
+    let mut run = Run::open(
+        "prior",
+        dir,
+        cfg,
+        dataset_name,
+        dataset_digest,
+        manifest,
+        &mut vs,
+        &mut opt,
+        tokens_per_step,
+    )?;
+    match &run.meta.vqvae_sha256 {
+        Some(sha) if run.start() > 0 && *sha != vq_sha => {
+            return Err(ModelError::Checkpoint(format!(
+                "{VQVAE_FILE}: changed since this prior's training began ({} was trained on the \
+                 codes of {sha}, the file is now {vq_sha}); train the prior into a new checkpoint",
+                relative(dir, &state_path(dir, "prior"))
+            )))
+        }
+        _ => run.meta.vqvae_sha256 = Some(vq_sha),
+    }
+    let (fraction, split_seed) =
+        run.resolve_split(cfg.val_fraction, cfg.seed, inherited.as_ref())?;
+    let split = data.split(fraction, split_seed)?;
+    run.init_validation(
+        &split,
+        fraction,
+        split_seed,
+        "cross_entropy",
+        cfg.eval_every,
+    );
+    if run.ahead() {
+        eprintln!(
+            "note: {} is at step {}, newer than {MANIFEST_FILE} (a checkpoint was interrupted): \
+             committing it",
+            relative(dir, &state_path(dir, "prior")),
+            run.start()
+        );
+        run.commit(&vs, &opt)?;
+    }
+    let (codes, states) = encode_windows(&vqvae, data);
+    let pick = |windows: &[usize]| {
+        let idx: Vec<i64> = windows.iter().map(|&w| w as i64).collect();
+        let idx = Tensor::from_slice(&idx);
+        (codes.index_select(0, &idx), states.index_select(0, &idx))
+    };
+    let (train_codes, _) = pick(&split.train);
+    let marginal = marginal_cross_entropy(&train_codes, k);
+    let (val_codes, val_states) = pick(&split.validation);
+
+    let start = run.start();
+    let bar = progress_bar(cfg, start, "prior");
+    let mut last: BTreeMap<String, f64> = run.meta.record.final_losses.clone();
     for step in start..cfg.steps {
         tch::manual_seed((cfg.seed ^ step.wrapping_mul(0x2545_F491_4F6C_DD1D)) as i64);
-        let idx: Vec<i64> = batch_indices(cfg.seed, step, cfg.batch_size, n)
+        let idx: Vec<i64> = batch_windows(cfg.seed, step, cfg.batch_size, &split.train)
             .into_iter()
             .map(|i| i as i64)
             .collect();
@@ -473,35 +1207,48 @@ pub fn train_prior(
         loss.backward();
         opt.clip_and_step(cfg);
         let done = step + 1;
-        if done % 50 == 0 || done == cfg.steps {
+        let evaluate = !split.validation.is_empty()
+            && (done.is_multiple_of(cfg.eval_every) || done == cfg.steps);
+        if done.is_multiple_of(50) || done == cfg.steps || evaluate {
             let ce = loss.double_value(&[]);
-            let rate = (done - start) as f64 * tokens_per_step / began.elapsed().as_secs_f64();
+            let rate = (done - start) as f64 * tokens_per_step
+                / run.progress.began.elapsed().as_secs_f64();
             last = [
                 ("cross_entropy".to_string(), ce),
                 ("marginal_cross_entropy".to_string(), marginal),
             ]
             .into_iter()
             .collect();
+            let val = if evaluate {
+                let v: BTreeMap<String, f64> = [(
+                    "cross_entropy".to_string(),
+                    eval_prior(&prior, &val_codes, &val_states),
+                )]
+                .into_iter()
+                .collect();
+                run.observe(done, &v, &vs);
+                Some(v)
+            } else {
+                None
+            };
+            let val_text = val
+                .as_ref()
+                .map(|v| format!(" | val ce {:.4}", v["cross_entropy"]))
+                .unwrap_or_default();
             bar.set_message(format!(
-                "ce {ce:.4} (code marginal {marginal:.4}) | {rate:.0} tok/s"
+                "ce {ce:.4} (code marginal {marginal:.4}) | {rate:.0} tok/s{val_text}"
             ));
+            run.log(done, &last, val.as_ref())?;
         }
         bar.set_position(done);
         log_line(cfg, &bar, "prior", done, 250);
-        if done % cfg.checkpoint_every == 0 || done == cfg.steps {
-            let progress = Progress {
-                start,
-                began,
-                tokens_per_step,
-            };
-            manifest.prior = Some(progress.record(cfg, dataset_name, dataset_digest, done, &last));
-            save_tensors(&vs, &dir.join(PRIOR_FILE))?;
-            opt.save(&state_path)?;
-            write_manifest(dir, &manifest)?;
+        if done.is_multiple_of(cfg.checkpoint_every) || done == cfg.steps {
+            run.advance(cfg, dataset_name, dataset_digest, done, &last);
+            run.commit(&vs, &opt)?;
         }
     }
     bar.finish();
-    Ok(manifest)
+    Ok(run.manifest)
 }
 
 /// Mean prior cross-entropy over every window (eval mode).

@@ -1,13 +1,16 @@
-//! `lmap-train`: train the L-MAP VQ-VAE and prior from a D4RL-format HDF5 file, and inspect
-//! checkpoints. Runs resume from the checkpoint directory they write.
+//! `lmap-train`: train the L-MAP VQ-VAE and prior from a D4RL-format HDF5 file, inspect
+//! checkpoints and plot their training curves. Runs resume from the checkpoint directory they
+//! write, also after a kill at any point (every file is written atomically, the manifest last).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use lmap_models::checkpoint::read_manifest;
+use lmap_models::checkpoint::{partial_files, read_manifest, ValidationRecord, METRICS_FILE};
 use lmap_models::dataset::file_digest;
-use lmap_models::train::{train_prior, train_vqvae, TrainConfig};
+use lmap_models::train::{
+    read_metrics, state_step, train_prior, train_vqvae, MetricsLine, TrainConfig,
+};
 use lmap_models::vqvae::{Alignment, VqLossConfig};
 use lmap_models::{EnvConfig, Manifest, ModelConfig, RawDataset, TokenDataset};
 
@@ -31,8 +34,18 @@ enum Command {
     Vqvae(VqvaeArgs),
     /// Train the prior of a checkpoint whose VQ-VAE is trained, on the same dataset.
     Prior(PriorArgs),
-    /// Print a checkpoint's manifest summary (validates it and its tensors).
+    /// Print a checkpoint's manifest summary (validates it, its tensors and their digests).
     Inspect { dir: PathBuf },
+    /// Draw a checkpoint's training and validation curves (from its metrics.jsonl) as a PNG.
+    Plot {
+        dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1200)]
+        width: u32,
+        #[arg(long, default_value_t = 800)]
+        height: u32,
+    },
     /// Write the synthetic point-mass dataset (D4RL layout) for smoke runs and tests.
     Synth {
         #[arg(long)]
@@ -59,13 +72,29 @@ struct Loop {
     seed: u64,
     #[arg(long, default_value_t = 1_000)]
     checkpoint_every: u64,
+    /// Fraction of the trajectories held out for validation, whole trajectories picked by a
+    /// shuffle seeded by --seed; 0 holds out none [vqvae default: 0.05; prior default: the
+    /// VQ-VAE's split, else 0.05]. Training batches never contain a held-out window.
+    #[arg(long)]
+    val_fraction: Option<f64>,
+    /// Steps between validation evaluations (the last step is always evaluated); the weights of
+    /// the lowest validation loss are the checkpoint's served weights.
+    #[arg(long, default_value_t = 500)]
+    eval_every: u64,
     /// No progress bar (for logs).
     #[arg(long)]
     quiet: bool,
 }
 
 impl Loop {
-    fn config(&self) -> Result<TrainConfig> {
+    fn config(&self, default_val_fraction: f64) -> Result<TrainConfig> {
+        let val_fraction = self.val_fraction.unwrap_or(default_val_fraction);
+        if !(val_fraction.is_finite() && (0.0..1.0).contains(&val_fraction)) {
+            bail!("--val-fraction: {val_fraction}, expected a number in [0, 1)");
+        }
+        if self.eval_every == 0 {
+            bail!("--eval-every: must be at least 1");
+        }
         if self.batch_size == 0 {
             bail!("--batch-size: must be at least 1");
         }
@@ -82,6 +111,8 @@ impl Loop {
             seed: self.seed,
             checkpoint_every: self.checkpoint_every,
             progress: !self.quiet,
+            val_fraction,
+            eval_every: self.eval_every,
             ..Default::default()
         })
     }
@@ -101,6 +132,21 @@ struct VqvaeArgs {
     /// Norm of the alignment term: l2 (paper) or l1 (official code).
     #[arg(long, default_value = "l2")]
     alignment: String,
+    /// Override the preset's width (for small experiments and tests).
+    #[arg(long)]
+    width: Option<usize>,
+    /// Override the preset's attention heads.
+    #[arg(long)]
+    heads: Option<usize>,
+    /// Override the preset's layer count (encoder, decoder and prior alike).
+    #[arg(long)]
+    layers: Option<usize>,
+    /// Override the preset's codebook size K.
+    #[arg(long)]
+    codebook_size: Option<usize>,
+    /// Override the preset's code dimension.
+    #[arg(long)]
+    code_dim: Option<usize>,
     #[arg(long)]
     out: PathBuf,
     #[command(flatten)]
@@ -141,6 +187,23 @@ fn load_tokens(path: &Path, env: &EnvConfig) -> Result<(TokenDataset, String)> {
     Ok((tokens, file_digest(path)?))
 }
 
+fn validation_summary(v: &ValidationRecord) -> String {
+    let s = &v.split;
+    let held = format!(
+        "held out {} of {} trajectories ({} windows, seed {})",
+        s.trajectories, s.total_trajectories, s.windows, s.seed
+    );
+    match &v.best {
+        Some(b) => format!(
+            "best {} {:.4} at step {} (served), {held}",
+            v.metric,
+            b.losses.get(&v.metric).copied().unwrap_or(f64::NAN),
+            b.step
+        ),
+        None => format!("not evaluated yet, {held}"),
+    }
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     lmap_models::set_threads(cli.threads);
@@ -154,7 +217,19 @@ fn main() -> Result<()> {
                 ),
             };
             let env = EnvConfig::for_env(&env_id)?;
-            let model = ModelConfig::preset(&a.preset)?;
+            let mut model = ModelConfig::preset(&a.preset)?;
+            model.width = a.width.unwrap_or(model.width);
+            model.heads = a.heads.unwrap_or(model.heads);
+            if let Some(n) = a.layers {
+                model.encoder_layers = n;
+                model.decoder_layers = n;
+                model.prior_layers = n;
+            }
+            model.codebook_size = a.codebook_size.unwrap_or(model.codebook_size);
+            model.code_dim = a.code_dim.unwrap_or(model.code_dim);
+            model
+                .validate()
+                .context("the model's sizes (--preset and its overrides)")?;
             let alignment = match a.alignment.as_str() {
                 "l2" => Alignment::L2,
                 "l1" => Alignment::L1,
@@ -176,7 +251,7 @@ fn main() -> Result<()> {
                 &name,
                 &digest,
                 manifest,
-                &a.train.config()?,
+                &a.train.config(0.05)?,
                 &a.out,
             )?;
             println!("{}", serde_json::to_string_pretty(&m.vqvae)?);
@@ -198,7 +273,18 @@ fn main() -> Result<()> {
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default();
-            let m = train_prior(&tokens, &name, &digest, &a.train.config()?, &a.ckpt)?;
+            // The prior holds out the trajectories the VQ-VAE held out.
+            let default_val = manifest
+                .vqvae_validation
+                .as_ref()
+                .map_or(0.05, |v| v.split.fraction);
+            let m = train_prior(
+                &tokens,
+                &name,
+                &digest,
+                &a.train.config(default_val)?,
+                &a.ckpt,
+            )?;
             println!("{}", serde_json::to_string_pretty(&m.prior)?);
         }
         Command::Inspect { dir } => {
@@ -255,9 +341,67 @@ fn main() -> Result<()> {
                     );
                 }
             }
+            for (name, v) in [
+                ("vqvae val", &m.vqvae_validation),
+                ("prior val", &m.prior_validation),
+            ] {
+                if let Some(v) = v {
+                    println!("  {name:<11} {}", validation_summary(v));
+                }
+            }
+            let trained = [("vqvae", &m.vqvae), ("prior", &m.prior)];
+            for (phase, rec) in trained {
+                match state_step(&dir, phase) {
+                    Ok(Some(step)) => {
+                        let committed = rec.as_ref().map_or(0, |r| r.steps);
+                        let note = if step > committed {
+                            " (newer than the manifest: an interrupted checkpoint; run the same \
+                             training command again to commit it)"
+                        } else {
+                            ""
+                        };
+                        println!("  train-state {phase} resumable from step {step}{note}");
+                    }
+                    Ok(None) => {}
+                    Err(e) => println!("  train-state {phase}: {e}"),
+                }
+            }
+            for p in partial_files(&dir) {
+                println!(
+                    "  note        {} is an interrupted write (never read; removed when training resumes)",
+                    p.display()
+                );
+            }
             if !m.notes.is_empty() {
                 println!("  notes       {}", m.notes);
             }
+        }
+        Command::Plot {
+            dir,
+            out,
+            width,
+            height,
+        } => {
+            if !(300..=8000).contains(&width) || !(200..=8000).contains(&height) {
+                bail!("--width/--height: {width}×{height}, expected 300–8000 × 200–8000 pixels");
+            }
+            let lines = read_metrics(&dir)?;
+            if lines.is_empty() {
+                bail!(
+                    "{}: no logged steps to plot",
+                    dir.join(METRICS_FILE).display()
+                );
+            }
+            let title = format!("lmap-train  {}", dir.display());
+            let canvas = plot::render(&title, &lines, width as usize, height as usize);
+            canvas.write_png(&out)?;
+            let count = |phase: &str| lines.iter().filter(|l| l.phase == phase).count();
+            println!(
+                "wrote {} ({} vqvae and {} prior logged steps)",
+                out.display(),
+                count("vqvae"),
+                count("prior")
+            );
         }
         Command::Synth {
             out,
@@ -276,4 +420,426 @@ fn main() -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Training curves as a PNG: a small raster (lines, markers, an 8×8 bitmap font), so that no
+/// system font or graphics library is needed.
+mod plot {
+    use std::path::Path;
+
+    use anyhow::{Context, Result};
+    use font8x8::UnicodeFonts;
+
+    use super::MetricsLine;
+
+    type Rgb = [u8; 3];
+    const WHITE: Rgb = [255, 255, 255];
+    const BLACK: Rgb = [20, 20, 20];
+    const GRID: Rgb = [225, 225, 225];
+    const AXIS: Rgb = [90, 90, 90];
+    const BLUE: Rgb = [31, 119, 180];
+    const ORANGE: Rgb = [255, 127, 14];
+    const GREEN: Rgb = [44, 160, 44];
+    const RED: Rgb = [214, 39, 40];
+    const GRAY: Rgb = [127, 127, 127];
+
+    pub struct Canvas {
+        width: usize,
+        height: usize,
+        /// RGB, row-major.
+        pixels: Vec<u8>,
+        /// Drawing is clipped to (x0, y0, x1, y1), exclusive ends.
+        clip: (i64, i64, i64, i64),
+    }
+
+    impl Canvas {
+        fn new(width: usize, height: usize) -> Self {
+            Self {
+                width,
+                height,
+                pixels: vec![255; width * height * 3],
+                clip: (0, 0, width as i64, height as i64),
+            }
+        }
+
+        fn unclip(&mut self) {
+            self.clip = (0, 0, self.width as i64, self.height as i64);
+        }
+
+        fn put(&mut self, x: i64, y: i64, c: Rgb) {
+            let (x0, y0, x1, y1) = self.clip;
+            if x >= x0 && x < x1 && y >= y0 && y < y1 {
+                let i = (y as usize * self.width + x as usize) * 3;
+                self.pixels[i..i + 3].copy_from_slice(&c);
+            }
+        }
+
+        fn fill(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, c: Rgb) {
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    self.put(x, y, c);
+                }
+            }
+        }
+
+        fn frame(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, c: Rgb) {
+            self.fill(x0, y0, x1, y0 + 1, c);
+            self.fill(x0, y1 - 1, x1, y1, c);
+            self.fill(x0, y0, x0 + 1, y1, c);
+            self.fill(x1 - 1, y0, x1, y1, c);
+        }
+
+        /// A line of `thick` pixels, stepped one pixel at a time along its longer extent.
+        fn line(&mut self, a: (f64, f64), b: (f64, f64), c: Rgb, thick: i64) {
+            let n = (b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil().max(1.0) as i64;
+            let lo = -(thick - 1) / 2;
+            for i in 0..=n {
+                let t = i as f64 / n as f64;
+                let x = (a.0 + (b.0 - a.0) * t).round() as i64;
+                let y = (a.1 + (b.1 - a.1) * t).round() as i64;
+                self.fill(x + lo, y + lo, x + lo + thick, y + lo + thick, c);
+            }
+        }
+
+        fn text(&mut self, x: i64, y: i64, s: &str, scale: i64, c: Rgb) {
+            for (i, ch) in s.chars().enumerate() {
+                let glyph = font8x8::BASIC_FONTS
+                    .get(ch)
+                    .or_else(|| font8x8::BASIC_FONTS.get('?'))
+                    .unwrap_or([0; 8]);
+                let gx = x + i as i64 * 8 * scale;
+                for (row, bits) in glyph.iter().enumerate() {
+                    for col in 0..8 {
+                        if bits & (1 << col) != 0 {
+                            let (px, py) = (gx + col * scale, y + row as i64 * scale);
+                            self.fill(px, py, px + scale, py + scale, c);
+                        }
+                    }
+                }
+            }
+        }
+
+        pub fn write_png(&self, path: &Path) -> Result<()> {
+            lmap_models::checkpoint::write_atomic(path, |tmp| {
+                let encode = || -> Result<(), png::EncodingError> {
+                    let file = std::fs::File::create(tmp)?;
+                    let mut enc = png::Encoder::new(
+                        std::io::BufWriter::new(file),
+                        self.width as u32,
+                        self.height as u32,
+                    );
+                    enc.set_color(png::ColorType::Rgb);
+                    enc.set_depth(png::BitDepth::Eight);
+                    let mut writer = enc.write_header()?;
+                    writer.write_image_data(&self.pixels)?;
+                    writer.finish()
+                };
+                encode().map_err(|e| {
+                    lmap_models::ModelError::Io(format!(
+                        "{}: cannot write PNG: {e}",
+                        path.display()
+                    ))
+                })
+            })
+            .with_context(|| format!("writing {}", path.display()))
+        }
+    }
+
+    fn text_width(s: &str, scale: i64) -> i64 {
+        s.chars().count() as i64 * 8 * scale
+    }
+
+    struct Series {
+        label: &'static str,
+        color: Rgb,
+        points: Vec<(f64, f64)>,
+        /// Sparse points (validation): drawn with a square at each.
+        markers: bool,
+    }
+
+    struct Panel {
+        title: &'static str,
+        log_y: bool,
+        series: Vec<Series>,
+    }
+
+    /// About `target` round ticks (1, 2 or 5 × 10^k apart) over [lo, hi].
+    fn linear_ticks(lo: f64, hi: f64, target: f64) -> Vec<f64> {
+        let raw = (hi - lo) / target;
+        let mag = 10f64.powf(raw.log10().floor());
+        let step = [1.0, 2.0, 5.0, 10.0]
+            .iter()
+            .map(|m| m * mag)
+            .find(|s| *s >= raw)
+            .unwrap_or(10.0 * mag);
+        let mut out = Vec::new();
+        let mut v = (lo / step).ceil() * step;
+        while v <= hi + step * 1e-9 {
+            out.push(if v.abs() < step * 1e-9 { 0.0 } else { v });
+            v += step;
+        }
+        out
+    }
+
+    /// Ticks of a log axis over [lo, hi] (values, not logs): decades, else 1-2-5, else linear.
+    fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
+        let (a, b) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
+        for mults in [&[1.0][..], &[1.0, 2.0, 5.0][..]] {
+            let ticks: Vec<f64> = (a..=b)
+                .flat_map(|e| mults.iter().map(move |m| m * 10f64.powi(e)))
+                .filter(|v| *v >= lo && *v <= hi)
+                .collect();
+            if ticks.len() >= 3 {
+                return ticks;
+            }
+        }
+        linear_ticks(lo, hi, 4.0)
+    }
+
+    fn label(v: f64) -> String {
+        let a = v.abs();
+        if a == 0.0 {
+            "0".into()
+        } else if !(1e-3..1e5).contains(&a) {
+            format!("{v:.0e}")
+        } else if a >= 100.0 {
+            format!("{v:.0}")
+        } else {
+            let s = format!("{v:.3}");
+            s.trim_end_matches('0').trim_end_matches('.').to_string()
+        }
+    }
+
+    fn step_label(v: f64) -> String {
+        if v >= 1000.0 && (v / 1000.0).fract() == 0.0 {
+            format!("{}k", v / 1000.0)
+        } else {
+            label(v)
+        }
+    }
+
+    fn draw(c: &mut Canvas, (x, y, w, h): (i64, i64, i64, i64), p: &Panel) {
+        c.unclip();
+        c.text(x + 64, y + 6, p.title, 2, BLACK);
+        let (px0, py0, px1, py1) = (x + 64, y + 30, x + w - 14, y + h - 34);
+        c.frame(px0, py0, px1, py1, AXIS);
+        c.text(
+            px0 + (px1 - px0 - text_width("step", 1)) / 2,
+            y + h - 14,
+            "step",
+            1,
+            AXIS,
+        );
+        let fy = |v: f64| if p.log_y { v.log10() } else { v };
+        let pts: Vec<(f64, f64)> = p
+            .series
+            .iter()
+            .flat_map(|s| s.points.iter().copied())
+            .filter(|(sx, v)| sx.is_finite() && v.is_finite() && (!p.log_y || *v > 0.0))
+            .collect();
+        if pts.is_empty() {
+            let msg = "no data";
+            c.text(
+                (px0 + px1 - text_width(msg, 2)) / 2,
+                (py0 + py1) / 2 - 8,
+                msg,
+                2,
+                GRAY,
+            );
+            return;
+        }
+        let xmax = pts.iter().map(|p| p.0).fold(1.0, f64::max);
+        let (mut lo, mut hi) = pts
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| {
+                (l.min(p.1), h.max(p.1))
+            });
+        if p.log_y {
+            if hi / lo < 1.5 {
+                (lo, hi) = (lo / 1.25, hi * 1.25);
+            }
+            let pad = (hi / lo).powf(0.05);
+            (lo, hi) = (lo / pad, hi * pad);
+        } else {
+            if hi - lo < 1e-9 * hi.abs().max(1.0) {
+                (lo, hi) = (lo - 0.5 * lo.abs().max(1.0), hi + 0.5 * hi.abs().max(1.0));
+            }
+            let pad = (hi - lo) * 0.05;
+            (lo, hi) = (lo - pad, hi + pad);
+        }
+        let (ly0, ly1) = (fy(lo), fy(hi));
+        let sx = |v: f64| px0 as f64 + 1.0 + v / xmax * (px1 - px0 - 3) as f64;
+        let sy = |v: f64| py1 as f64 - 2.0 - (fy(v) - ly0) / (ly1 - ly0) * (py1 - py0 - 3) as f64;
+        let yticks = if p.log_y {
+            log_ticks(lo, hi)
+        } else {
+            linear_ticks(lo, hi, 6.0)
+        };
+        for t in yticks {
+            let ty = sy(t).round() as i64;
+            c.fill(px0 + 1, ty, px1 - 1, ty + 1, GRID);
+            c.fill(px0 - 4, ty, px0, ty + 1, AXIS);
+            let s = label(t);
+            c.text(px0 - 6 - text_width(&s, 1), ty - 4, &s, 1, BLACK);
+        }
+        for t in linear_ticks(0.0, xmax, 5.0) {
+            let tx = sx(t).round() as i64;
+            c.fill(tx, py0 + 1, tx + 1, py1 - 1, GRID);
+            c.fill(tx, py1, tx + 1, py1 + 4, AXIS);
+            let s = step_label(t);
+            c.text(tx - text_width(&s, 1) / 2, py1 + 7, &s, 1, BLACK);
+        }
+        c.clip = (px0 + 1, py0 + 1, px1 - 1, py1 - 1);
+        for s in &p.series {
+            let pts: Vec<(f64, f64)> = s
+                .points
+                .iter()
+                .copied()
+                .filter(|(_, v)| v.is_finite() && (!p.log_y || *v > 0.0))
+                .map(|(a, b)| (sx(a), sy(b)))
+                .collect();
+            for w in pts.windows(2) {
+                c.line(w[0], w[1], s.color, 2);
+            }
+            if s.markers || pts.len() == 1 {
+                for &(mx, my) in &pts {
+                    let (mx, my) = (mx.round() as i64, my.round() as i64);
+                    c.fill(mx - 3, my - 3, mx + 4, my + 4, s.color);
+                }
+            }
+        }
+        // Legend, top right inside the plot.
+        let shown: Vec<&Series> = p.series.iter().filter(|s| !s.points.is_empty()).collect();
+        let lw = shown
+            .iter()
+            .map(|s| text_width(s.label, 1))
+            .max()
+            .unwrap_or(0)
+            + 38;
+        let (lx1, ly0) = (px1 - 8, py0 + 8);
+        let lx0 = lx1 - lw;
+        let lh = 8 + 14 * shown.len() as i64;
+        c.fill(lx0, ly0, lx1, ly0 + lh, WHITE);
+        c.frame(lx0, ly0, lx1, ly0 + lh, GRID);
+        for (i, s) in shown.iter().enumerate() {
+            let yy = ly0 + 8 + 14 * i as i64;
+            let mid = (yy + 3) as f64;
+            c.line(
+                (lx0 as f64 + 6.0, mid),
+                (lx0 as f64 + 26.0, mid),
+                s.color,
+                2,
+            );
+            if s.markers {
+                c.fill(lx0 + 13, yy, lx0 + 20, yy + 7, s.color);
+            }
+            c.text(lx0 + 32, yy, s.label, 1, BLACK);
+        }
+        c.unclip();
+    }
+
+    fn series(
+        lines: &[MetricsLine],
+        phase: &str,
+        label: &'static str,
+        color: Rgb,
+        val: bool,
+        value: impl Fn(&std::collections::BTreeMap<String, f64>) -> Option<f64>,
+    ) -> Series {
+        let points = lines
+            .iter()
+            .filter(|l| l.phase == phase)
+            .filter_map(|l| {
+                let m = if val { l.val.as_ref()? } else { &l.train };
+                Some((l.step as f64, value(m)?))
+            })
+            .collect();
+        Series {
+            label,
+            color,
+            points,
+            markers: val,
+        }
+    }
+
+    /// Four panels: the VQ-VAE's loss (training batch and validation, log scale), its codebook
+    /// perplexity, the prior's cross-entropy (with the code marginal's) and its perplexity.
+    pub fn render(title: &str, lines: &[MetricsLine], width: usize, height: usize) -> Canvas {
+        let key =
+            |k: &'static str| move |m: &std::collections::BTreeMap<String, f64>| m.get(k).copied();
+        let exp = |k: &'static str| {
+            move |m: &std::collections::BTreeMap<String, f64>| m.get(k).map(|v| v.exp())
+        };
+        let panels = [
+            Panel {
+                title: "VQ-VAE loss (log scale)",
+                log_y: true,
+                series: vec![
+                    series(lines, "vqvae", "train total", BLUE, false, key("total")),
+                    series(
+                        lines,
+                        "vqvae",
+                        "train reconstruction",
+                        ORANGE,
+                        false,
+                        key("reconstruction"),
+                    ),
+                    series(lines, "vqvae", "val total", GREEN, true, key("total")),
+                    series(
+                        lines,
+                        "vqvae",
+                        "val reconstruction",
+                        RED,
+                        true,
+                        key("reconstruction"),
+                    ),
+                ],
+            },
+            Panel {
+                title: "VQ-VAE codebook perplexity",
+                log_y: false,
+                series: vec![series(
+                    lines,
+                    "vqvae",
+                    "train batch",
+                    BLUE,
+                    false,
+                    key("perplexity"),
+                )],
+            },
+            Panel {
+                title: "prior cross-entropy (nats)",
+                log_y: false,
+                series: vec![
+                    series(lines, "prior", "train", BLUE, false, key("cross_entropy")),
+                    series(lines, "prior", "val", GREEN, true, key("cross_entropy")),
+                    series(
+                        lines,
+                        "prior",
+                        "code marginal",
+                        GRAY,
+                        false,
+                        key("marginal_cross_entropy"),
+                    ),
+                ],
+            },
+            Panel {
+                title: "prior perplexity exp(CE)",
+                log_y: false,
+                series: vec![
+                    series(lines, "prior", "train", BLUE, false, exp("cross_entropy")),
+                    series(lines, "prior", "val", GREEN, true, exp("cross_entropy")),
+                ],
+            },
+        ];
+        let mut c = Canvas::new(width, height);
+        c.text(12, 8, title, 2, BLACK);
+        let top = 34;
+        let (pw, ph) = (width as i64 / 2, (height as i64 - top) / 2);
+        for (i, p) in panels.iter().enumerate() {
+            let (col, row) = (i as i64 % 2, i as i64 / 2);
+            draw(&mut c, (col * pw, top + row * ph, pw, ph), p);
+        }
+        c
+    }
 }
