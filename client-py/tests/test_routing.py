@@ -1,4 +1,5 @@
-"""Consistent-hash routing: stable across processes, balanced, minimal movement, client routes by it."""
+"""Consistent-hash routing: stable across processes, balanced, minimal movement, client routes by it; the
+failover order (the next distinct replica clockwise, skipping replicas marked down) and the down marks."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from lmap_client.routing import HashRing, episode_id_for, hash64, new_episode_id
+from lmap_client.routing import HashRing, ReplicaHealth, episode_id_for, hash64, new_episode_id
 
 IDS = [f"episode-{i}" for i in range(20_000)]
 
@@ -93,3 +94,83 @@ def test_client_routes_episodes_by_the_ring(fixture_servers):
     client.close()
     with pytest.raises(ValueError):
         PlannerClient(addrs, client_episode_ids=False)
+
+
+NODES = ["a:1", "b:2", "c:3", "d:4"]
+
+
+def _clockwise_owners(ring: HashRing, key: str) -> list[str]:
+    """Owners of the ring's points read clockwise from h(key) (an independent walk over all the points)."""
+    h = hash64(key)
+    points = sorted((hash64(f"{n}#{i}"), n) for n in ring.nodes for i in range(ring.vnodes))
+    after = [n for p, n in points if p >= h]
+    return after + [n for p, n in points if p < h]
+
+
+def test_preference_is_the_clockwise_order_of_first_meeting():
+    ring = HashRing(NODES)
+    for key in IDS[:300]:
+        pref = ring.preference(key)
+        assert sorted(pref) == sorted(NODES)  # every node once
+        assert pref[0] == ring.node_for(key)
+        assert pref == list(dict.fromkeys(_clockwise_owners(ring, key)))
+    assert HashRing(["solo:1"]).preference("x") == ["solo:1"]
+
+
+def test_next_node_is_the_next_distinct_node_clockwise_skipping_down_ones():
+    ring = HashRing(NODES)
+    for key in IDS[:300]:
+        pref = ring.preference(key)
+        owner = pref[0]
+        assert ring.next_node(key, owner) == pref[1]
+        assert ring.next_node(key, pref[1]) == pref[2]
+        assert ring.next_node(key, pref[-1]) == owner  # it wraps round
+        assert ring.next_node(key, owner, skip={pref[1]}) == pref[2]
+        assert ring.next_node(key, owner, skip={pref[1], pref[2]}) == pref[3]
+        assert ring.next_node(key, owner, skip=set(pref[1:])) is None  # nobody left
+        # with the failed replica down, the ring routes new episodes where the failover goes
+        assert ring.node_for(key, down={owner}) == pref[1]
+        assert ring.node_for(key, down={owner, pref[1]}) == pref[2]
+        assert ring.node_for(key, down=set(NODES)) == owner  # all down: the owner still
+        others = [n for n in NODES if n != owner]
+        assert ring.node_for(key, down={others[0]}) == owner  # a down replica that is not its owner: no change
+    assert HashRing(["solo:1"]).next_node("x", "solo:1") is None
+    with pytest.raises(ValueError):
+        ring.next_node("x", "z:9")
+
+
+@pytest.mark.parametrize("dead", NODES)
+def test_failover_goes_where_the_ring_without_the_dead_node_routes(dead):
+    # The next distinct node clockwise is the owner on the ring that lost the dead node: the failover target is
+    # consistent with the ring a client without that replica would build, and only the dead node's ids move.
+    ring, without = HashRing(NODES), HashRing([n for n in NODES if n != dead])
+    for key in IDS[:2000]:
+        if ring.node_for(key) == dead:
+            assert ring.next_node(key, dead) == without.node_for(key)
+        else:
+            assert ring.node_for(key, down={dead}) == ring.node_for(key) == without.node_for(key)
+
+
+def test_failover_spreads_the_dead_nodes_ids_over_the_others():
+    ring = HashRing(NODES)
+    moved = Counter(ring.next_node(k, "a:1") for k in IDS if ring.node_for(k) == "a:1")
+    assert set(moved) == {"b:2", "c:3", "d:4"}  # not all onto one neighbour (vnodes)
+    assert min(moved.values()) > 0.15 * sum(moved.values())
+
+
+def test_replica_health_marks_down_for_a_while_then_probes():
+    now = [100.0]
+    health = ReplicaHealth(down_s=5.0, clock=lambda: now[0])
+    assert health.needs_check("a:1") and not health.reached("a:1") and not health.is_down("a:1")
+    health.mark_up("a:1")
+    assert not health.needs_check("a:1") and health.reached("a:1")
+    health.mark_down("a:1")
+    assert health.is_down("a:1") and health.down() == {"a:1"} and health.needs_check("a:1")
+    now[0] += 4.9
+    assert health.is_down("a:1")
+    now[0] += 0.2  # past down_s: routed to again, but its next call checks that it connects first (the probe)
+    assert not health.is_down("a:1") and health.down() == set() and health.needs_check("a:1")
+    health.mark_down("a:1")  # the probe failed: down again
+    assert health.is_down("a:1")
+    health.mark_up("a:1")  # the probe connected
+    assert not health.is_down("a:1") and not health.needs_check("a:1")
