@@ -217,4 +217,5 @@ class FixtureServer:
         self.server.start()
 
     def stop(self) -> None:
-        self.server.stop(0)
+        """Stop at once and wait until it is stopped (its port then refuses connections)."""
+        self.server.stop(0).wait()
