@@ -14,6 +14,12 @@ Seeds: episode k (0-based) resets the environment with ``env_seed = seed + k``; 
 SeedSequence children of env_seed). An episode's result therefore depends on (seed, k) only, not on the
 worker count or on which worker ran it.
 
+Failover (``lmap`` over unary calls, the client's default): when an episode's replica dies, the client moves
+the episode to the next replica of the ring and the episode goes on there (``lmap_client.client`` module doc).
+Each row counts its moves (``failovers``) and their total stall (``failover_stall_s``); the summary gives the
+stall per failover (median, mean, max; all of them and ``by_call``: moved at an Act, mid-episode, or at its
+StartEpisode) and the clients' counters summed over the workers (``client``).
+
 "Latency" is the client-measured wall time of one decision (an Act round trip for ``lmap``, one policy
 evaluation otherwise). Scores: ``lmap_client.scores`` (D4RL-normalised for locomotion; HIV and currency report
 raw returns unless ``ref`` = (random, expert) returns is given).
@@ -45,12 +51,14 @@ if TYPE_CHECKING:
 CSV_COLUMNS = [
     "episode", "env_seed", "planner_seed", "policy", "return", "normalized_score", "length", "terminated",
     "truncated", "decisions", "latency_p50_ms", "latency_p99_ms", "latency_mean_ms", "iterations_mean",
-    "budget_cut_frac", "expected_return_mean", "deadline_retries", "replica", "episode_id", "worker", "wall_s",
-    "error",
+    "budget_cut_frac", "expected_return_mean", "deadline_retries", "failovers", "failover_stall_s", "replica",
+    "episode_id", "worker", "wall_s", "error",
 ]
 # Columns that vary from run to run (timing, placement); everything else is a function of (seed, k).
 NONDETERMINISTIC_COLUMNS = {"latency_p50_ms", "latency_p99_ms", "latency_mean_ms", "worker", "wall_s", "episode_id",
-                            "deadline_retries"}
+                            "deadline_retries", "failovers", "failover_stall_s"}
+# The client counters each lmap row carries (cumulative in its worker's client; summed over workers in the summary).
+CLIENT_COUNTERS = ("calls", "retries", "connect_failures", "marked_down", "rerouted", "failovers", "act_failovers")
 
 
 def planner_seed(env_seed: int) -> int:
@@ -111,6 +119,10 @@ class _Policy(Protocol):
 
     def end(self) -> None: ...
 
+    def stats(self) -> dict[str, Any]:
+        """Row fields of the episode just played (after ``end``, also when it failed)."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -131,6 +143,9 @@ class _RandomPolicy:
 
     def end(self) -> None:
         pass
+
+    def stats(self) -> dict[str, Any]:
+        return {}
 
     def close(self) -> None:
         pass
@@ -163,6 +178,7 @@ class _LmapPolicy:
         self.client = PlannerClient(cfg.servers, token=cfg.token, root_cert=cfg.root_cert, tls=cfg.tls)
         self.streams: dict[str, ActStream] = {}
         self.ep: Episode | None = None
+        self.played: Episode | None = None  # the last episode begun (kept after end, for stats)
 
     def _backend(self, episode_id: str) -> PlannerClient | ActStream:
         if not self.cfg.stream:
@@ -177,9 +193,11 @@ class _LmapPolicy:
 
         eid = new_episode_id()
         backend = self._backend(eid)
-        ep = self.ep = backend.episode(seed=planner_seed(env_seed), budget_ms=self.cfg.budget_ms, episode_id=eid,
-                                       max_iterations=self.cfg.max_iterations,
-                                       execute_actions=self.cfg.execute_actions, **self.cfg.overrides)
+        self.played = None
+        ep = backend.episode(seed=planner_seed(env_seed), budget_ms=self.cfg.budget_ms, episode_id=eid,
+                             max_iterations=self.cfg.max_iterations, execute_actions=self.cfg.execute_actions,
+                             **self.cfg.overrides)
+        self.ep = self.played = ep
         return {"planner_seed": ep.seed, "episode_id": ep.id, "replica": ep.replica}
 
     def decide(self, obs: npt.NDArray[Any]) -> tuple[npt.NDArray[Any], dict[str, Any]]:
@@ -208,6 +226,15 @@ class _LmapPolicy:
         if self.ep is not None:
             ep, self.ep = self.ep, None
             ep.close()
+
+    def stats(self) -> dict[str, Any]:
+        metrics = self.client.metrics.as_dict()
+        out: dict[str, Any] = {"_client": {k: metrics[k] for k in CLIENT_COUNTERS}}
+        ep = self.played
+        if ep is not None:  # where it ended (after a failover: not its ring owner), how often it moved
+            out.update(replica=ep.replica, failovers=ep.failovers, failover_stall_s=float(sum(ep.failover_stalls_s)),
+                       _failover_stalls_s=list(ep.failover_stalls_s), _failover_calls=list(ep.failover_calls))
+        return out
 
     def close(self) -> None:
         for s in self.streams.values():
@@ -273,6 +300,7 @@ class EpisodeWorker:
                 self.policy.end()
             except Exception as e:  # noqa: BLE001
                 row["error"] = row["error"] or f"{type(e).__name__} at end: {e}"
+            row.update(self.policy.stats())
         row.update({"return": total, "length": length, "terminated": int(terminated), "truncated": int(truncated),
                     "decisions": len(latencies), "latency_p50_ms": _percentile(latencies, 50),
                     "latency_p99_ms": _percentile(latencies, 99),
@@ -351,7 +379,9 @@ def _run_ray(cfg: FarmConfig, address: str) -> Iterable[dict[str, Any]]:
 @dataclass
 class FarmResult:
     config: FarmConfig
-    rows: list[dict[str, Any]]  # sorted by episode; CSV_COLUMNS plus _latencies_ms, _iterations
+    # sorted by episode; CSV_COLUMNS plus _latencies_ms, _iterations and (lmap) _failover_stalls_s,
+    # _failover_calls, _client
+    rows: list[dict[str, Any]]
     summary: dict[str, Any]
     model_info: dict[str, Any] = field(default_factory=dict)
     wall_s: float = 0.0
@@ -376,6 +406,8 @@ def summarize(cfg: FarmConfig, rows: list[dict[str, Any]]) -> dict[str, Any]:
     ok = [r for r in rows if not r["error"]]
     out: dict[str, Any] = {"env_id": cfg.env_id, "policy": cfg.policy, "episodes": len(ok),
                            "failed": len(rows) - len(ok), "alpha": cfg.alpha}
+    if cfg.policy == "lmap":
+        out["failovers"] = _failover_summary(rows)
     if not ok:
         return out
     returns = [r["return"] for r in ok]
@@ -403,6 +435,30 @@ def summarize(cfg: FarmConfig, rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _failover_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Failovers of all rows (failed ones too), the stall per failover, and the clients' counters summed over
+    the workers (each row carries its worker's cumulative counters: the last one per worker is its total)."""
+    def stats(stalls: list[float]) -> dict[str, float] | None:
+        return ({"median": float(np.median(stalls)), "mean": float(np.mean(stalls)), "max": float(np.max(stalls))}
+                if stalls else None)
+
+    moves = [(c, float(x)) for r in rows for c, x in zip(r.get("_failover_calls", ()), r.get("_failover_stalls_s", ()),
+                                                          strict=True)]
+    by_call = {call: [x for c, x in moves if c == call] for call in ("Act", "StartEpisode")}
+    out: dict[str, Any] = {"count": len(moves), "episodes": sum(1 for r in rows if r.get("failovers")),
+                           "stall_s": stats([x for _, x in moves]),
+                           "by_call": {c: {"count": len(xs), "stall_s": stats(xs)} for c, xs in by_call.items() if xs}}
+    per_worker: dict[str, dict[str, int]] = {}
+    for r in rows:
+        counters = r.get("_client")
+        if counters:
+            totals = per_worker.setdefault(r["worker"], dict.fromkeys(CLIENT_COUNTERS, 0))
+            for k in CLIENT_COUNTERS:
+                totals[k] = max(totals[k], int(counters.get(k, 0)))
+    out["client"] = {k: sum(w[k] for w in per_worker.values()) for k in CLIENT_COUNTERS}
+    return out
+
+
 def format_summary(s: dict[str, Any]) -> str:
     def pm(d: dict[str, float] | None, fmt: str = "{:.2f}") -> str:
         return "n/a" if d is None else f"{fmt.format(d['mean'])} ± {fmt.format(d['stderr'])}"
@@ -424,6 +480,13 @@ def format_summary(s: dict[str, Any]) -> str:
         if "episodes_per_replica" in s:
             lines.append("  replicas             " + ", ".join(f"{k}: {v}" for k, v in
                                                               sorted(s["episodes_per_replica"].items())))
+    fo = s.get("failovers")
+    if fo and fo["count"]:
+        lines.append(f"  failovers            {fo['count']} in {fo['episodes']} episodes, stall per failover median "
+                     f"{fo['stall_s']['median']:.3f} s, max {fo['stall_s']['max']:.3f} s")
+        for call, c in fo["by_call"].items():
+            lines.append(f"    at {call:<17} {c['count']}, stall median {c['stall_s']['median']:.3f} s, "
+                         f"max {c['stall_s']['max']:.3f} s")
     return "\n".join(lines)
 
 

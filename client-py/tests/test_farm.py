@@ -216,3 +216,35 @@ def test_lmap_policy_gives_up_after_its_retries():
     policy.ep = _FlakyEpisode(_LmapPolicy.DEADLINE_RETRIES + 1)
     with pytest.raises(DeadlineExceeded):
         policy.decide(np.zeros(3))
+
+
+def test_failover_summary_counts_moves_and_sums_the_workers_counters():
+    from lmap_client.farm import format_summary, summarize
+
+    def row(k, worker, calls, stalls, client):
+        return {"episode": k, "worker": worker, "error": "", "return": 1.0, "normalized_score": float("nan"),
+                "length": 3, "_latencies_ms": [1.0], "_iterations": [2], "budget_cut_frac": 0.0, "replica": "a:1",
+                "failovers": len(stalls), "failover_stall_s": sum(stalls), "_failover_calls": calls,
+                "_failover_stalls_s": stalls, "_client": client}
+
+    def counters(failovers, act_failovers, marked_down):
+        return {"calls": 10, "retries": 1, "connect_failures": 0, "marked_down": marked_down, "rerouted": 2,
+                "failovers": failovers, "act_failovers": act_failovers}
+
+    rows = [row(0, "w1", ["Act"], [0.5], counters(1, 1, 1)),
+            row(1, "w1", [], [], counters(1, 1, 1)),
+            row(2, "w2", ["StartEpisode"], [0.25], counters(1, 0, 1)),
+            row(3, "w2", ["StartEpisode", "Act"], [0.01, 1.5], counters(3, 1, 2))]  # cumulative per worker
+    cfg = FarmConfig(env_id=ENV, policy="lmap", servers=["a:1"], episodes=4)
+    fo = summarize(cfg, rows)["failovers"]
+    assert fo["count"] == 4 and fo["episodes"] == 3
+    assert fo["stall_s"] == {"median": pytest.approx(0.375), "mean": pytest.approx(2.26 / 4), "max": 1.5}
+    assert fo["by_call"]["Act"] == {"count": 2, "stall_s": {"median": 1.0, "mean": 1.0, "max": 1.5}}
+    assert fo["by_call"]["StartEpisode"]["count"] == 2
+    # each worker's last counters are its totals: w1 1 failover, w2 3
+    assert fo["client"]["failovers"] == 4 == fo["count"] and fo["client"]["act_failovers"] == 2
+    assert fo["client"]["marked_down"] == 3 and fo["client"]["calls"] == 20
+    text = format_summary(summarize(cfg, rows))
+    assert "failovers            4 in 3 episodes" in text and "at Act" in text
+    # no failovers: no line
+    assert "failovers" not in format_summary(summarize(cfg, [row(0, "w1", [], [], counters(0, 0, 0))]))
