@@ -445,7 +445,7 @@ class _Base:
                 if self._takeover(ep.id, replica, {replica}) is None:
                     raise
                 error = e
-                yield _Op("check", replica)  # down, or only this call was lost: new episodes go by the answer
+                yield _Op("check", replica)  # is it down (marked so), or was only this answer lost?
         tried, after = {replica}, replica
         while (target := self._takeover(ep.id, after, tried)) is not None:
             tried.add(target)
