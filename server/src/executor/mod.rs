@@ -136,6 +136,18 @@ impl Executor {
         }
     }
 
+    /// A handle with no planner thread behind it: every [`Executor::submit`] answers UNAVAILABLE.
+    /// The fuzz targets ([`crate::service::fuzzing`]) run the handlers' validation on it.
+    pub(crate) fn stopped() -> Executor {
+        let (tx, _) = mpsc::sync_channel(1);
+        let (_, state) = watch::channel(ExecState::Failed("no planner thread".into()));
+        Executor {
+            tx,
+            state,
+            thread: Mutex::new(None),
+        }
+    }
+
     /// Queues an Act. On a full queue the job is handed back with RESOURCE_EXHAUSTED.
     pub fn submit(&self, job: ActJob) -> Result<(), (Box<ActJob>, ServeError)> {
         match self.tx.try_send(Msg::Act(Box::new(job))) {
