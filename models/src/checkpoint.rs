@@ -446,6 +446,69 @@ pub fn write_manifest(dir: &Path, manifest: &Manifest) -> Result<(), ModelError>
     write_bytes_atomic(&dir.join(MANIFEST_FILE), (text + "\n").as_bytes())
 }
 
+/// Float32 parameters of the VQ-VAE and of the prior that `shape` and `model` describe, from
+/// the sizes alone (every variable of [`VqVae::new`] and [`Prior::new`], ema buffers included);
+/// saturating, so that absurd sizes give a count no file can hold.
+pub fn parameter_counts(shape: TokenShape, model: &ModelConfig) -> (u128, u128) {
+    let n = |v: usize| v as u128;
+    let (e, t, k, d, o) = (
+        n(model.width),
+        n(shape.tokens_per_window),
+        n(model.codebook_size),
+        n(model.code_dim),
+        n(shape.obs_dim),
+    );
+    let mul = |a: u128, b: u128| a.saturating_mul(b);
+    // A linear layer with bias; a block: two layer norms, qkv (3E), proj, fc (4E), out.
+    let linear = |i: u128, out: u128| mul(i, out).saturating_add(out);
+    let block = mul(mul(12, e), e).saturating_add(mul(13, e));
+    let blocks = |layers: usize| mul(n(layers), block);
+    let vqvae = [
+        linear(n(shape.input_dim()), e),
+        mul(t, e),
+        blocks(model.encoder_layers),
+        linear(e, d),
+        mul(mul(2, k), d).saturating_add(k),
+        linear(o.saturating_add(d), e),
+        mul(t, e),
+        blocks(model.decoder_layers),
+        mul(2, e),
+        linear(e, n(shape.output_dim())),
+    ];
+    let prior = [
+        mul(k, e),
+        mul(t, e),
+        linear(o, e),
+        blocks(model.prior_layers),
+        mul(2, e),
+        mul(e, k),
+    ];
+    let sum = |v: &[u128]| v.iter().fold(0u128, |a, &b| a.saturating_add(b));
+    (sum(&vqvae), sum(&prior))
+}
+
+/// Checks that `dir/name` is large enough for the `parameters` float32 values the manifest's
+/// network needs, before the network is built: a manifest describing a larger model than its
+/// weights is rejected without allocating it.
+fn check_weights_size(
+    dir: &Path,
+    name: &str,
+    network: &str,
+    parameters: u128,
+) -> Result<(), ModelError> {
+    let path = dir.join(name);
+    let bytes = std::fs::metadata(&path)
+        .map_err(|e| io_err(&path, "cannot stat", e))?
+        .len();
+    if parameters.saturating_mul(4) > bytes as u128 {
+        return Err(ModelError::Checkpoint(format!(
+            "{name}: {bytes} bytes cannot hold the manifest's {network} ({parameters} float32 \
+             parameters); the manifest's model sizes and the weights do not belong together"
+        )));
+    }
+    Ok(())
+}
+
 /// Builds the VQ-VAE the manifest describes, in a fresh VarStore.
 pub fn new_vqvae(manifest: &Manifest, device: Device) -> (nn::VarStore, VqVae) {
     let vs = nn::VarStore::new(device);
@@ -475,6 +538,10 @@ impl Checkpoint {
         }
         verify_file(dir, &manifest, VQVAE_FILE)?;
         verify_file(dir, &manifest, PRIOR_FILE)?;
+        let (vqvae_parameters, prior_parameters) =
+            parameter_counts(manifest.shape, &manifest.model);
+        check_weights_size(dir, VQVAE_FILE, "VQ-VAE", vqvae_parameters)?;
+        check_weights_size(dir, PRIOR_FILE, "prior", prior_parameters)?;
         let (mut vqvae_vs, vqvae) = new_vqvae(&manifest, device);
         load_tensors(&mut vqvae_vs, &dir.join(VQVAE_FILE))?;
         let (mut prior_vs, prior) = new_prior(&manifest, device);

@@ -1,0 +1,118 @@
+//! The fuzz targets `checkpoint_load` and `dataset_validate` on stable Rust: every committed
+//! seed of `fuzz/corpus/<target>/`, then seeded mutations of them for 10 s each
+//! (`LMAP_FUZZ_REPLAY_SECS` changes it). docs/fuzzing.md.
+//!
+//! `write_seeds` (ignored) regenerates the generated seeds from the entry points' encoders.
+
+#[path = "../../fuzz/replay.rs"]
+mod replay;
+
+use std::path::{Path, PathBuf};
+
+use lmap_models::checkpoint::{
+    new_prior, new_vqvae, parameter_counts, write_manifest, MANIFEST_FILE,
+};
+use lmap_models::fuzzing::{
+    checkpoint_load, checkpoint_seeds, dataset_seeds, dataset_validate, tiny_manifest,
+};
+use lmap_models::{Checkpoint, ModelError};
+use tch::Device;
+
+fn corpus(target: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../fuzz/corpus/{target}"))
+}
+
+#[test]
+fn checkpoint_load_corpus_and_mutations() {
+    let budget = replay::budget(10.0);
+    let (_, runs) = replay::replay(
+        "checkpoint_load",
+        &corpus("checkpoint_load"),
+        checkpoint_load,
+        budget,
+        0x15,
+    );
+    assert!(runs > 0 || budget.is_zero());
+}
+
+#[test]
+fn dataset_validate_corpus_and_mutations() {
+    let budget = replay::budget(10.0);
+    let (_, runs) = replay::replay(
+        "dataset_validate",
+        &corpus("dataset_validate"),
+        dataset_validate,
+        budget,
+        0x15,
+    );
+    assert!(runs > 0 || budget.is_zero());
+}
+
+fn numel(vs: &tch::nn::VarStore) -> u128 {
+    vs.variables().values().map(|t| t.numel() as u128).sum()
+}
+
+#[test]
+fn parameter_counts_are_those_of_the_networks() {
+    let mut m = tiny_manifest();
+    for (width, heads, layers, k, d, t) in [(2, 1, 1, 4, 2, 2), (24, 3, 2, 16, 8, 3)] {
+        m.model.width = width;
+        m.model.heads = heads;
+        m.model.encoder_layers = layers;
+        m.model.decoder_layers = layers + 1;
+        m.model.prior_layers = layers;
+        m.model.codebook_size = k;
+        m.model.code_dim = d;
+        m.shape.tokens_per_window = t;
+        m.env.tokens_per_window = t;
+        let (vqvae, prior) = parameter_counts(m.shape, &m.model);
+        assert_eq!(vqvae, numel(&new_vqvae(&m, Device::Cpu).0), "{:?}", m.model);
+        assert_eq!(prior, numel(&new_prior(&m, Device::Cpu).0), "{:?}", m.model);
+    }
+}
+
+/// Found by `checkpoint_load`: a manifest whose model sizes are far larger than its weight
+/// files made `Checkpoint::load` build the networks first (a libtorch allocation failure, a
+/// panic in tch; sizes of a few tens of thousands are an out-of-memory kill instead).
+#[test]
+fn a_manifest_larger_than_its_weights_is_rejected_before_building_it() {
+    let dir = tempfile::tempdir().unwrap();
+    Checkpoint::untrained(tiny_manifest(), Device::Cpu)
+        .unwrap()
+        .save(dir.path())
+        .unwrap();
+    for width in [1usize << 40, 30_000] {
+        let mut m = tiny_manifest();
+        m.model.width = width;
+        std::fs::remove_file(dir.path().join(MANIFEST_FILE)).unwrap();
+        write_manifest(dir.path(), &m).unwrap();
+        match Checkpoint::load(dir.path(), Device::Cpu) {
+            Err(ModelError::Checkpoint(msg)) => assert!(
+                msg.starts_with("vqvae.safetensors: ") && msg.contains("cannot hold"),
+                "{msg}"
+            ),
+            other => panic!("width {width}: {other:?}"),
+        }
+    }
+}
+
+/// `cargo test -p lmap-models --test fuzz_corpus -- --ignored write_seeds`: writes the
+/// generated seeds (`gen-*`) into the corpus directories.
+#[test]
+#[ignore]
+fn write_seeds() {
+    let sets = [
+        (
+            "checkpoint_load",
+            checkpoint_seeds().expect("checkpoint seeds"),
+        ),
+        ("dataset_validate", dataset_seeds()),
+    ];
+    for (target, seeds) in sets {
+        let dir = corpus(target);
+        std::fs::create_dir_all(&dir).unwrap();
+        for (name, bytes) in seeds {
+            std::fs::write(dir.join(format!("gen-{name}")), bytes).unwrap();
+        }
+    }
+}
