@@ -61,6 +61,10 @@ pub struct TlsConfig {
     pub key: PathBuf,
 }
 
+/// The HTTP/2 header list the transport accepts before it answers on its own (431 or GOAWAY,
+/// uncounted); `limits.max_metadata_bytes` below it is answered and counted by the service.
+pub const MAX_HEADER_LIST_BYTES: u32 = 1 << 20;
+
 /// Request and resource limits (reported by `GetModelInfo`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -95,6 +99,18 @@ pub struct LimitsConfig {
     pub session_idle_ttl_s: u32,
     /// How many ended/expired/evicted ids are remembered (to tell them from unknown ones).
     pub remembered_ids: u32,
+    /// Open gRPC connections at most (also kept below the descriptor limit); a connection
+    /// beyond it is closed at once.
+    pub max_connections: u32,
+    /// A connection that has not sent its HTTP/2 (or TLS) handshake by then is closed,
+    /// milliseconds.
+    pub handshake_timeout_ms: u32,
+    /// HTTP/2 keepalive: seconds between the server's pings on an idle connection (0 = off); a
+    /// connection whose peer does not answer within the same time is closed.
+    pub keepalive_interval_s: u32,
+    /// Request headers (metadata) of one call at most, bytes as HTTP/2 counts them
+    /// (name + value + 32 per entry); RESOURCE_EXHAUSTED beyond.
+    pub max_metadata_bytes: u32,
 }
 
 impl Default for LimitsConfig {
@@ -115,6 +131,10 @@ impl Default for LimitsConfig {
             max_message_bytes: 1 << 20,
             session_idle_ttl_s: 600,
             remembered_ids: 4096,
+            max_connections: 4096,
+            handshake_timeout_ms: 10_000,
+            keepalive_interval_s: 60,
+            max_metadata_bytes: 16 << 10,
         }
     }
 }
@@ -334,6 +354,15 @@ pub struct Args {
     #[arg(long, env = "LMAP_MAX_MESSAGE_BYTES")]
     pub max_message_bytes: Option<u32>,
     /// Idle seconds before an episode expires [default: 600].
+    /// Open gRPC connections at most (also kept below `ulimit -n`).
+    #[arg(long, env = "LMAP_MAX_CONNECTIONS")]
+    pub max_connections: Option<u32>,
+    /// Milliseconds a new connection may take to send its handshake.
+    #[arg(long, env = "LMAP_HANDSHAKE_TIMEOUT_MS")]
+    pub handshake_timeout_ms: Option<u32>,
+    /// Request metadata (headers) of one call at most, bytes.
+    #[arg(long, env = "LMAP_MAX_METADATA_BYTES")]
+    pub max_metadata_bytes: Option<u32>,
     #[arg(long, env = "LMAP_SESSION_TTL_S")]
     pub session_ttl_s: Option<u32>,
     /// Rows per forward pass, merged across episodes; 0 = no cross-episode batching [default: 256].
@@ -384,6 +413,8 @@ impl ServerConfig {
             })?;
             cfg.auth_token = Some(Secret::new(tok.trim()));
         }
+        // The tree budget is a limit, the planner's own a default: the limit wins.
+        cfg.planner.max_nodes = cfg.planner.max_nodes.min(cfg.limits.max_tree_nodes);
         cfg.validate()?;
         Ok(cfg)
     }
@@ -425,6 +456,9 @@ impl ServerConfig {
             global_max_nodes => limits.global_max_nodes,
             max_message_bytes => limits.max_message_bytes,
             session_ttl_s => limits.session_idle_ttl_s,
+            max_connections => limits.max_connections,
+            handshake_timeout_ms => limits.handshake_timeout_ms,
+            max_metadata_bytes => limits.max_metadata_bytes,
             max_batch_rows => executor.max_batch_rows,
             max_wait_us => executor.max_wait_us,
             queue_capacity => executor.queue_capacity,
@@ -495,6 +529,8 @@ impl ServerConfig {
             ("limits.max_episode_id_len", l.max_episode_id_len),
             ("limits.max_message_bytes", l.max_message_bytes),
             ("limits.session_idle_ttl_s", l.session_idle_ttl_s),
+            ("limits.max_connections", l.max_connections),
+            ("limits.handshake_timeout_ms", l.handshake_timeout_ms),
             ("executor.queue_capacity", self.executor.queue_capacity),
         ];
         for (field, v) in pos {
@@ -504,6 +540,12 @@ impl ServerConfig {
         }
         if l.max_message_bytes < 1024 {
             return Err(invalid("limits.max_message_bytes", "must be at least 1024"));
+        }
+        if !(1024..=MAX_HEADER_LIST_BYTES).contains(&l.max_metadata_bytes) {
+            return Err(invalid(
+                "limits.max_metadata_bytes",
+                format!("must lie in 1024..={MAX_HEADER_LIST_BYTES}"),
+            ));
         }
         if l.global_max_nodes < l.max_tree_nodes as u64 {
             return Err(invalid(
@@ -537,7 +579,6 @@ impl ServerConfig {
                 l.max_outcome_samples,
             ),
             ("planner.leaf_batch", p.leaf_batch, l.max_leaf_parallelism),
-            ("planner.max_nodes", p.max_nodes, l.max_tree_nodes),
         ];
         for (field, v, max) in bounded {
             if v > max {
@@ -572,4 +613,20 @@ pub fn apply_planner_sets(
         obj.insert(k.to_string(), val);
     }
     serde_json::from_value(v).map_err(|e| invalid("planner", e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_tree_limit_below_the_planner_default_lowers_the_default() {
+        let args = Args {
+            checkpoint: Some("ckpt".into()),
+            max_tree_nodes: Some(3000),
+            ..Args::default()
+        };
+        let cfg = ServerConfig::load(&args).expect("--max-tree-nodes 3000 alone is valid");
+        assert_eq!(cfg.planner.max_nodes, 3000);
+    }
 }

@@ -185,6 +185,22 @@ impl From<PlannerError> for ServeError {
     }
 }
 
+/// tonic's decoder rejects some requests before any handler runs: too large (OUT_OF_RANGE) or
+/// not parseable (tonic says INTERNAL, but a request that cannot be decoded is the client's
+/// fault: INVALID_ARGUMENT). The code and message the service answers with instead, naming the
+/// field (`request`) like every other error; None for any other status.
+pub fn decoder_rejection(code: Code, message: &str) -> Option<(Code, String)> {
+    let code = match code {
+        Code::OutOfRange | Code::InvalidArgument => code,
+        // prost's decode errors all read "failed to decode Protobuf message: ...".
+        Code::Internal if message.contains("failed to decode Protobuf message") => {
+            Code::InvalidArgument
+        }
+        _ => return None,
+    };
+    Some((code, format!("request: {message}")))
+}
+
 /// Short label of a gRPC code for metrics (`OK`, `INVALID_ARGUMENT`, ...).
 pub fn code_label(code: Code) -> &'static str {
     match code {

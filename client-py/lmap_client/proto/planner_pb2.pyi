@@ -77,7 +77,7 @@ class PlannerSettings(_message.Message):
     def __init__(self, root_candidates: _Optional[int] = ..., root_keep_ratio: _Optional[float] = ..., outcome_samples: _Optional[int] = ..., codes_per_state: _Optional[int] = ..., keep_ratio: _Optional[float] = ..., depth: _Optional[int] = ..., iterations: _Optional[int] = ..., exploration: _Optional[float] = ..., widening_alpha: _Optional[float] = ..., widening_epsilon: _Optional[float] = ..., leaf_parallelism: _Optional[int] = ..., selection: _Optional[str] = ..., compat: _Optional[str] = ..., widening: _Optional[bool] = ..., parallel_expansion: _Optional[bool] = ..., no_search: _Optional[bool] = ..., tree_discount: _Optional[float] = ..., reroot_tolerance: _Optional[float] = ...) -> None: ...
 
 class Limits(_message.Message):
-    __slots__ = ("min_budget_ms", "max_budget_ms", "default_budget_ms", "max_iterations", "max_depth", "max_root_candidates", "max_sessions", "max_tree_nodes", "max_episode_id_len", "max_message_bytes", "session_idle_ttl_s")
+    __slots__ = ("min_budget_ms", "max_budget_ms", "default_budget_ms", "max_iterations", "max_depth", "max_root_candidates", "max_sessions", "max_tree_nodes", "max_episode_id_len", "max_message_bytes", "session_idle_ttl_s", "max_metadata_bytes")
     MIN_BUDGET_MS_FIELD_NUMBER: _ClassVar[int]
     MAX_BUDGET_MS_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_BUDGET_MS_FIELD_NUMBER: _ClassVar[int]
@@ -89,6 +89,7 @@ class Limits(_message.Message):
     MAX_EPISODE_ID_LEN_FIELD_NUMBER: _ClassVar[int]
     MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     SESSION_IDLE_TTL_S_FIELD_NUMBER: _ClassVar[int]
+    MAX_METADATA_BYTES_FIELD_NUMBER: _ClassVar[int]
     min_budget_ms: int
     max_budget_ms: int
     default_budget_ms: int
@@ -100,7 +101,8 @@ class Limits(_message.Message):
     max_episode_id_len: int
     max_message_bytes: int
     session_idle_ttl_s: int
-    def __init__(self, min_budget_ms: _Optional[int] = ..., max_budget_ms: _Optional[int] = ..., default_budget_ms: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_depth: _Optional[int] = ..., max_root_candidates: _Optional[int] = ..., max_sessions: _Optional[int] = ..., max_tree_nodes: _Optional[int] = ..., max_episode_id_len: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., session_idle_ttl_s: _Optional[int] = ...) -> None: ...
+    max_metadata_bytes: int
+    def __init__(self, min_budget_ms: _Optional[int] = ..., max_budget_ms: _Optional[int] = ..., default_budget_ms: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_depth: _Optional[int] = ..., max_root_candidates: _Optional[int] = ..., max_sessions: _Optional[int] = ..., max_tree_nodes: _Optional[int] = ..., max_episode_id_len: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., session_idle_ttl_s: _Optional[int] = ..., max_metadata_bytes: _Optional[int] = ...) -> None: ...
 
 class StartEpisodeRequest(_message.Message):
     __slots__ = ("episode_id", "seed", "default_budget_ms", "overrides")
@@ -161,7 +163,7 @@ class ActResponse(_message.Message):
     def __init__(self, action: _Optional[_Iterable[float]] = ..., macro_actions: _Optional[_Iterable[float]] = ..., code: _Optional[int] = ..., expected_return: _Optional[float] = ..., stats: _Optional[_Union[SearchStats, _Mapping]] = ..., queue_seconds: _Optional[float] = ..., search_seconds: _Optional[float] = ..., decision: _Optional[int] = ...) -> None: ...
 
 class SearchStats(_message.Message):
-    __slots__ = ("iterations", "nodes", "model_calls", "max_batch", "mean_batch", "model_seconds", "tree_seconds", "budget_cut", "depth", "rerooted", "reused_nodes", "deadline_seconds")
+    __slots__ = ("iterations", "nodes", "model_calls", "max_batch", "mean_batch", "model_seconds", "tree_seconds", "budget_cut", "depth", "rerooted", "reused_nodes", "deadline_seconds", "node_budget_hit")
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     NODES_FIELD_NUMBER: _ClassVar[int]
     MODEL_CALLS_FIELD_NUMBER: _ClassVar[int]
@@ -174,6 +176,7 @@ class SearchStats(_message.Message):
     REROOTED_FIELD_NUMBER: _ClassVar[int]
     REUSED_NODES_FIELD_NUMBER: _ClassVar[int]
     DEADLINE_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    NODE_BUDGET_HIT_FIELD_NUMBER: _ClassVar[int]
     iterations: int
     nodes: int
     model_calls: int
@@ -186,7 +189,8 @@ class SearchStats(_message.Message):
     rerooted: bool
     reused_nodes: int
     deadline_seconds: float
-    def __init__(self, iterations: _Optional[int] = ..., nodes: _Optional[int] = ..., model_calls: _Optional[int] = ..., max_batch: _Optional[int] = ..., mean_batch: _Optional[float] = ..., model_seconds: _Optional[float] = ..., tree_seconds: _Optional[float] = ..., budget_cut: _Optional[bool] = ..., depth: _Optional[int] = ..., rerooted: _Optional[bool] = ..., reused_nodes: _Optional[int] = ..., deadline_seconds: _Optional[float] = ...) -> None: ...
+    node_budget_hit: bool
+    def __init__(self, iterations: _Optional[int] = ..., nodes: _Optional[int] = ..., model_calls: _Optional[int] = ..., max_batch: _Optional[int] = ..., mean_batch: _Optional[float] = ..., model_seconds: _Optional[float] = ..., tree_seconds: _Optional[float] = ..., budget_cut: _Optional[bool] = ..., depth: _Optional[int] = ..., rerooted: _Optional[bool] = ..., reused_nodes: _Optional[int] = ..., deadline_seconds: _Optional[float] = ..., node_budget_hit: _Optional[bool] = ...) -> None: ...
 
 class EndEpisodeRequest(_message.Message):
     __slots__ = ("episode_id",)

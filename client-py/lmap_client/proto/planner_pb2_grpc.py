@@ -94,7 +94,9 @@ class PlannerServicer:
 
     def ActStream(self, request_iterator, context):
         """The same three calls over one bidirectional stream (per episode or per worker). Responses
-        come back in request order; an error answers its request and the stream stays open.
+        come back in request order; an error answers its request and the stream stays open. A
+        message that cannot be decoded (or is too large) ends the stream with its status, after the
+        answers of every message before it.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

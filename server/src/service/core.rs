@@ -141,12 +141,14 @@ impl Core {
                 default_budget_ms: l.default_budget_ms,
                 max_iterations: l.max_iterations,
                 max_depth: l.max_depth,
-                max_root_candidates: l.max_root_candidates,
+                // The planner also bounds candidates by the codebook: advertise what is accepted.
+                max_root_candidates: l.max_root_candidates.min(self.spec.codebook_size as u32),
                 max_sessions: l.max_sessions,
                 max_tree_nodes: l.max_tree_nodes,
                 max_episode_id_len: l.max_episode_id_len,
                 max_message_bytes: l.max_message_bytes,
                 session_idle_ttl_s: l.session_idle_ttl_s,
+                max_metadata_bytes: l.max_metadata_bytes,
             }),
             server_version: format!("lmap-server/{}", env!("CARGO_PKG_VERSION")),
             precision: self.identity.precision.clone(),
@@ -215,17 +217,31 @@ impl Core {
         Ok(proto::EndEpisodeResponse { decisions })
     }
 
+    /// One Act. A client deadline (`grpc-timeout`) is also raced here, a little before tonic's
+    /// own timer would drop the call as CANCELLED: a deadline the server lets pass is answered
+    /// DEADLINE_EXCEEDED.
     pub(super) async fn act(
         &self,
         req: proto::ActRequest,
         timeout: Option<Duration>,
         arrived: Instant,
     ) -> Result<proto::ActResponse, ServeError> {
-        let t0 = Instant::now();
-        let r = self.act_inner(req, timeout, arrived).await;
-        let outcome = if r.is_ok() { "ok" } else { "error" };
-        metrics::histogram!(m::ACT_SECONDS, "outcome" => outcome)
-            .record(t0.elapsed().as_secs_f64());
+        let mut timer = ActTimer {
+            start: Instant::now(),
+            outcome: None,
+        };
+        let inner = self.act_inner(req, timeout, arrived);
+        let r = match timeout {
+            Some(t) => {
+                // One timer tick (1 ms) ahead of tonic's, which started just before `arrived`.
+                let answer_by = arrived + t.saturating_sub((t / 2).min(Duration::from_millis(1)));
+                tokio::time::timeout_at(answer_by.into(), inner)
+                    .await
+                    .unwrap_or(Err(ServeError::Deadline(t.as_secs_f64() * 1e3)))
+            }
+            None => inner.await,
+        };
+        timer.outcome = Some(if r.is_ok() { "ok" } else { "error" });
         r
     }
 
@@ -345,6 +361,7 @@ impl Core {
                 model_seconds: s.model_time.as_secs_f64(),
                 tree_seconds: s.tree_time.as_secs_f64(),
                 budget_cut: s.budget_cut,
+                node_budget_hit: s.node_budget_hit,
                 depth: s.depth_built,
                 rerooted: s.rerooted,
                 reused_nodes: s.reused_nodes,
@@ -376,6 +393,20 @@ impl Core {
             request_id: msg.request_id,
             response: Some(r.unwrap_or_else(|e| Rs::Error(e.to_stream_error()))),
         }
+    }
+}
+
+/// Records an Act's latency when it ends, also when its client cancelled it (the future is
+/// dropped): outcome `ok`, `error` or `cancelled`.
+struct ActTimer {
+    start: Instant,
+    outcome: Option<&'static str>,
+}
+
+impl Drop for ActTimer {
+    fn drop(&mut self) {
+        metrics::histogram!(m::ACT_SECONDS, "outcome" => self.outcome.unwrap_or("cancelled"))
+            .record(self.start.elapsed().as_secs_f64());
     }
 }
 

@@ -10,10 +10,13 @@ use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, oneshot};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
+use tonic::metadata::MetadataValue;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
-use super::core::{stream_episode, Core};
+use super::core::{stream_episode, validate_episode_id, Core};
+use crate::error::{decoder_rejection, FIELD_KEY};
+use crate::layer::Arrival;
 use crate::proto::{self, planner_server::Planner};
 
 /// The tonic service.
@@ -52,7 +55,47 @@ fn grpc_timeout(md: &tonic::metadata::MetadataMap) -> Option<Duration> {
         .and_then(parse_grpc_timeout)
 }
 
-type ResponseStream = Pin<Box<dyn Stream<Item = Result<proto::StreamResponse, Status>> + Send>>;
+type Answer = Result<proto::StreamResponse, Status>;
+type ResponseStream = Pin<Box<dyn Stream<Item = Answer> + Send>>;
+
+/// The last message of each episode of one stream, so that the next one waits for it. Bounded:
+/// entries whose message has finished are dropped once the map outgrows the messages that can
+/// be in flight, so a stream of ever-new ids costs no more than [`STREAM_IN_FLIGHT`]-ish entries.
+#[derive(Default)]
+struct EpisodeOrder {
+    last: HashMap<String, oneshot::Receiver<()>>,
+}
+
+impl EpisodeOrder {
+    /// Registers a message of `id`: what it must wait for, and the sender that marks it done.
+    fn follow(&mut self, id: &str) -> (Option<oneshot::Receiver<()>>, Option<oneshot::Sender<()>>) {
+        if self.last.len() >= 4 * STREAM_IN_FLIGHT {
+            // A finished (or abandoned) message's receiver is closed or holds its signal.
+            self.last
+                .retain(|_, rx| matches!(rx.try_recv(), Err(oneshot::error::TryRecvError::Empty)));
+        }
+        let (tx, rx) = oneshot::channel();
+        (self.last.insert(id.to_string(), rx), Some(tx))
+    }
+
+    #[cfg(test)]
+    fn len(&self) -> usize {
+        self.last.len()
+    }
+}
+
+/// A stream message tonic's decoder rejected, answered as the service answers it everywhere.
+fn decoder_status(status: Status) -> Status {
+    match decoder_rejection(status.code(), status.message()) {
+        Some((code, message)) => {
+            let mut s = Status::new(code, message);
+            s.metadata_mut()
+                .insert(FIELD_KEY, MetadataValue::from_static("request"));
+            s
+        }
+        None => status,
+    }
+}
 
 /// Messages of one ActStream processed concurrently (answers stay in request order).
 const STREAM_IN_FLIGHT: usize = 64;
@@ -87,7 +130,10 @@ impl Planner for PlannerService {
         &self,
         request: Request<proto::ActRequest>,
     ) -> Result<Response<proto::ActResponse>, Status> {
-        let arrived = Instant::now();
+        let arrived = request
+            .extensions()
+            .get::<Arrival>()
+            .map_or_else(Instant::now, |a| a.0);
         let span = tracing::info_span!(
             "Act",
             episode_id = %request.get_ref().episode_id.chars().take(64).collect::<String>(),
@@ -128,54 +174,59 @@ impl Planner for PlannerService {
         self.core.check_auth(request.metadata())?;
         let span = tracing::info_span!("ActStream");
         let mut input = request.into_inner();
-        let (order_tx, mut order_rx) =
-            mpsc::channel::<oneshot::Receiver<proto::StreamResponse>>(STREAM_IN_FLIGHT);
+        let max_id = self.core.cfg.limits.max_episode_id_len as usize;
+        // Every accepted message's answer goes through `order` (request order), and so does the
+        // status that ends the stream: it is sent only after every earlier answer.
+        let (order_tx, mut order_rx) = mpsc::channel::<oneshot::Receiver<Answer>>(STREAM_IN_FLIGHT);
         let (out_tx, out_rx) = mpsc::channel(STREAM_IN_FLIGHT);
         let core = self.core.clone();
-        let reader_out = out_tx.clone();
         tokio::spawn(
             async move {
-                // Messages of one episode run one after the other (in request order); those of
-                // different episodes run concurrently.
-                let mut last: HashMap<String, oneshot::Receiver<()>> = HashMap::new();
+                let mut episodes = EpisodeOrder::default();
                 while let Some(item) = input.next().await {
-                    match item {
-                        Ok(msg) => {
-                            let (tx, rx) = oneshot::channel();
-                            if order_tx.send(rx).await.is_err() {
-                                break;
-                            }
-                            let (done_tx, done_rx) = oneshot::channel::<()>();
-                            let prev = match stream_episode(&msg) {
-                                Some(id) => last.insert(id.to_string(), done_rx),
-                                None => None,
-                            };
-                            let core = core.clone();
-                            tokio::spawn(
-                                async move {
-                                    if let Some(p) = prev {
-                                        let _ = p.await;
-                                    }
-                                    let _ = tx.send(core.stream_message(msg).await);
-                                    let _ = done_tx.send(());
-                                }
-                                .in_current_span(),
-                            );
-                        }
+                    let (tx, rx) = oneshot::channel();
+                    if order_tx.send(rx).await.is_err() {
+                        break;
+                    }
+                    let msg = match item {
+                        Ok(msg) => msg,
                         Err(status) => {
                             // A malformed or oversized message ends the stream with its status.
-                            let _ = reader_out.send(Err(status)).await;
+                            let _ = tx.send(Err(decoder_status(status)));
                             break;
                         }
-                    }
+                    };
+                    // Messages of one episode run one after the other (in request order); those
+                    // of different episodes run concurrently. Only valid ids are remembered:
+                    // an invalid one is answered with its error without waiting for anything.
+                    let id =
+                        stream_episode(&msg).filter(|id| validate_episode_id(id, max_id).is_ok());
+                    let (prev, done) = match id {
+                        Some(id) => episodes.follow(id),
+                        None => (None, None),
+                    };
+                    let core = core.clone();
+                    tokio::spawn(
+                        async move {
+                            if let Some(p) = prev {
+                                let _ = p.await;
+                            }
+                            let _ = tx.send(Ok(core.stream_message(msg).await));
+                            if let Some(d) = done {
+                                let _ = d.send(());
+                            }
+                        }
+                        .in_current_span(),
+                    );
                 }
             }
             .instrument(span),
         );
         tokio::spawn(async move {
             while let Some(rx) = order_rx.recv().await {
-                let Ok(resp) = rx.await else { continue };
-                if out_tx.send(Ok(resp)).await.is_err() {
+                let Ok(answer) = rx.await else { continue };
+                let last = answer.is_err();
+                if out_tx.send(answer).await.is_err() || last {
                     break;
                 }
             }
@@ -183,5 +234,34 @@ impl Planner for PlannerService {
         Ok(Response::new(
             Box::pin(ReceiverStream::new(out_rx)) as ResponseStream
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stream_of_ever_new_episode_ids_keeps_a_bounded_order_map() {
+        let mut order = EpisodeOrder::default();
+        let mut running = Vec::new();
+        for i in 0..10_000 {
+            let (prev, done) = order.follow(&format!("ep-{i}"));
+            assert!(prev.is_none());
+            // Messages finish (their done fires) except a few that stay in flight.
+            if i % 1000 == 0 {
+                running.push(done);
+            } else if let Some(d) = done {
+                let _ = d.send(());
+            }
+        }
+        assert!(order.len() <= 4 * STREAM_IN_FLIGHT + 1, "{}", order.len());
+        // A message of an episode still in flight waits for it.
+        let (prev, _) = order.follow("ep-9000");
+        let mut prev = prev.expect("ep-9000 is in flight");
+        assert!(matches!(
+            prev.try_recv(),
+            Err(oneshot::error::TryRecvError::Empty)
+        ));
     }
 }
