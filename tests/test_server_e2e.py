@@ -103,3 +103,27 @@ def test_real_server_plans_reports_metrics_and_drains_on_sigterm(server):
     assert messages[-1] == "exit 0"
     # The effective configuration is logged, and no secret could be in it.
     assert any(m == "effective configuration" for m in messages)
+
+
+def test_sigterm_while_loading_or_warming_up_is_logged_and_exits_cleanly(checkpoint, tmp_path):
+    """The signal handler is installed before the checkpoint loads: a SIGTERM at start-up stops the server
+    with a log line and exit code 0 instead of killing it silently."""
+    import time
+
+    srv = Server(checkpoint, tmp_path / "server.log")
+    try:
+        deadline = time.monotonic() + 60
+        while "effective configuration" not in srv.log.read_text():
+            assert srv.proc.poll() is None, srv.log.read_text()
+            assert time.monotonic() < deadline, srv.log.read_text()
+            time.sleep(0.005)
+        srv.proc.send_signal(signal.SIGTERM)
+        assert srv.proc.wait(timeout=60) == 0, srv.log.read_text()
+    finally:
+        if srv.proc.poll() is None:
+            srv.proc.kill()
+            srv.proc.wait()
+    lines = [json.loads(line) for line in srv.log.read_text().splitlines() if line.strip()]
+    messages = [line.get("fields", {}).get("message", "") for line in lines]
+    assert "signal received" in messages
+    assert messages[-1] == "exit 0"

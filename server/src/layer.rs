@@ -2,6 +2,8 @@
 //! code (`lmap_requests_total{rpc, code}`) and times it. It sees what no handler sees: calls
 //! rejected by the decoder (message size), unknown methods, health and reflection calls, and
 //! calls whose client went away (counted as CANCELLED when the response is dropped unfinished).
+//! It also refuses calls whose metadata is over the limit, as a counted RESOURCE_EXHAUSTED (the
+//! transport's own refusal, HTTP 431, reaches clients as UNKNOWN and is seen by no one).
 
 use std::future::Future;
 use std::pin::Pin;
@@ -9,19 +11,33 @@ use std::task::{Context, Poll};
 use std::time::Instant;
 
 use http_body::{Body, Frame};
+use percent_encoding::{percent_decode, percent_encode, AsciiSet, CONTROLS};
 use tonic::Code;
 
-use crate::error::{code_label, FIELD_KEY};
+use crate::error::{code_label, decoder_rejection, FIELD_KEY};
 use crate::metrics as m;
 
-/// The layer.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct CountLayer;
+/// The layer; it also answers calls whose metadata is larger than `max_metadata_bytes`
+/// (RESOURCE_EXHAUSTED, field `metadata`) without running them.
+#[derive(Debug, Clone, Copy)]
+pub struct CountLayer {
+    max_metadata_bytes: usize,
+}
+
+impl CountLayer {
+    /// Counts every call; refuses metadata over `max_metadata_bytes`.
+    pub fn new(max_metadata_bytes: usize) -> Self {
+        CountLayer { max_metadata_bytes }
+    }
+}
 
 impl<S> tower::Layer<S> for CountLayer {
     type Service = Count<S>;
     fn layer(&self, inner: S) -> Count<S> {
-        Count { inner }
+        Count {
+            inner,
+            max_metadata_bytes: self.max_metadata_bytes,
+        }
     }
 }
 
@@ -29,7 +45,34 @@ impl<S> tower::Layer<S> for CountLayer {
 #[derive(Debug, Clone)]
 pub struct Count<S> {
     inner: S,
+    max_metadata_bytes: usize,
 }
+
+/// Request header bytes as HTTP/2 counts them for its header list limit.
+fn metadata_bytes(h: &http::HeaderMap) -> usize {
+    h.iter().map(|(k, v)| k.as_str().len() + v.len() + 32).sum()
+}
+
+/// A trailers-only gRPC answer (no body): status, message and field in the headers.
+fn refusal(code: Code, field: &'static str, message: &str) -> http::Response<()> {
+    let mut r = http::Response::new(());
+    let h = r.headers_mut();
+    h.insert(
+        http::header::CONTENT_TYPE,
+        http::HeaderValue::from_static("application/grpc"),
+    );
+    h.insert("grpc-status", http::HeaderValue::from(code as i32));
+    if let Ok(v) = http::HeaderValue::from_str(&format!("{field}: {message}")) {
+        h.insert("grpc-message", v);
+    }
+    h.insert(FIELD_KEY, http::HeaderValue::from_static(field));
+    r
+}
+
+/// When the call reached this layer, as a request extension: within microseconds of tonic's own
+/// `grpc-timeout` timer, which starts just outside it. Deadlines count from here.
+#[derive(Debug, Clone, Copy)]
+pub struct Arrival(pub Instant);
 
 /// A low-cardinality label for a request path.
 pub fn rpc_label(path: &str) -> &'static str {
@@ -77,26 +120,33 @@ fn status_of(headers: &http::HeaderMap) -> Option<Code> {
     Some(Code::from_i32(n))
 }
 
-/// tonic's own decoder rejects oversized or malformed messages before any handler runs; give
-/// those statuses the field (`request`) like every other error of the service.
-fn name_decoder_field(code: Code, h: &mut http::HeaderMap) {
-    if h.contains_key(FIELD_KEY)
-        || !matches!(
-            code,
-            Code::OutOfRange | Code::Internal | Code::InvalidArgument
-        )
-    {
-        return;
+/// tonic's own decoder rejects oversized or malformed messages before any handler runs; answer
+/// those as the service answers every error (see [`decoder_rejection`]). Returns the code
+/// answered.
+fn name_decoder_field(code: Code, h: &mut http::HeaderMap) -> Code {
+    if h.contains_key(FIELD_KEY) {
+        return code;
     }
-    h.insert(FIELD_KEY, http::HeaderValue::from_static("request"));
     let msg = h
         .get("grpc-message")
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("")
-        .to_string();
-    if let Ok(v) = http::HeaderValue::from_str(&format!("request: {msg}")) {
+        .map(|v| {
+            percent_decode(v.as_bytes())
+                .decode_utf8_lossy()
+                .into_owned()
+        })
+        .unwrap_or_default();
+    let Some((code, message)) = decoder_rejection(code, &msg) else {
+        return code;
+    };
+    h.insert(FIELD_KEY, http::HeaderValue::from_static("request"));
+    h.insert("grpc-status", http::HeaderValue::from(code as i32));
+    // gRPC over HTTP/2: grpc-message percent-encodes everything outside 0x20..=0x7E, and '%'.
+    const GRPC_MESSAGE: &AsciiSet = &CONTROLS.add(b'%');
+    let encoded = percent_encode(message.as_bytes(), GRPC_MESSAGE).to_string();
+    if let Ok(v) = http::HeaderValue::from_str(&encoded) {
         h.insert("grpc-message", v);
     }
+    code
 }
 
 impl<S, ReqBody, ResBody> tower::Service<http::Request<ReqBody>> for Count<S>
@@ -113,12 +163,34 @@ where
         self.inner.poll_ready(cx)
     }
 
-    fn call(&mut self, req: http::Request<ReqBody>) -> Self::Future {
+    fn call(&mut self, mut req: http::Request<ReqBody>) -> Self::Future {
         let mut guard = CallGuard {
             rpc: rpc_label(req.uri().path()),
             start: Instant::now(),
             done: false,
         };
+        req.extensions_mut().insert(Arrival(guard.start));
+        let size = metadata_bytes(req.headers());
+        if size > self.max_metadata_bytes {
+            let code = Code::ResourceExhausted;
+            let message = format!(
+                "{size} bytes of request headers exceed the limit of {} (limits.max_metadata_bytes)",
+                self.max_metadata_bytes
+            );
+            tracing::debug!(rpc = guard.rpc, size, "metadata over the limit");
+            guard.finish(code);
+            let (parts, ()) = refusal(code, "metadata", &message).into_parts();
+            // An async block, not `ready(..)`: it holds no `S::Error`, which need not be Send.
+            return Box::pin(async move {
+                Ok(http::Response::from_parts(
+                    parts,
+                    CountedBody {
+                        inner: None,
+                        guard: None,
+                    },
+                ))
+            });
+        }
         let fut = self.inner.call(req);
         Box::pin(async move {
             let resp = match fut.await {
@@ -132,7 +204,7 @@ where
             // Trailers-only responses (errors) carry grpc-status in the headers.
             let guard = match status_of(&parts.headers) {
                 Some(code) => {
-                    name_decoder_field(code, &mut parts.headers);
+                    let code = name_decoder_field(code, &mut parts.headers);
                     guard.finish(code);
                     None
                 }
@@ -140,15 +212,19 @@ where
             };
             Ok(http::Response::from_parts(
                 parts,
-                CountedBody { inner: body, guard },
+                CountedBody {
+                    inner: Some(body),
+                    guard,
+                },
             ))
         })
     }
 }
 
-/// A response body that records the call when its trailers (grpc-status) go by.
+/// A response body that records the call when its trailers (grpc-status) go by; None for an
+/// answer the layer made itself (trailers-only, already recorded).
 pub struct CountedBody<B> {
-    inner: B,
+    inner: Option<B>,
     guard: Option<CallGuard>,
 }
 
@@ -161,35 +237,43 @@ impl<B: Body + Unpin> Body for CountedBody<B> {
         cx: &mut Context<'_>,
     ) -> Poll<Option<Result<Frame<Self::Data>, Self::Error>>> {
         let this = &mut *self;
-        let r = Pin::new(&mut this.inner).poll_frame(cx);
-        match &r {
-            Poll::Ready(Some(Ok(frame))) => {
-                if let Some(t) = frame.trailers_ref() {
+        let Some(inner) = this.inner.as_mut() else {
+            return Poll::Ready(None);
+        };
+        let r = Pin::new(inner).poll_frame(cx);
+        match r {
+            Poll::Ready(Some(Ok(mut frame))) => {
+                if let Some(t) = frame.trailers_mut() {
+                    let code = name_decoder_field(status_of(t).unwrap_or(Code::Unknown), t);
                     if let Some(mut g) = this.guard.take() {
-                        g.finish(status_of(t).unwrap_or(Code::Unknown));
+                        g.finish(code);
                     }
                 }
+                Poll::Ready(Some(Ok(frame)))
             }
-            Poll::Ready(Some(Err(_))) => {
+            Poll::Ready(Some(Err(e))) => {
                 if let Some(mut g) = this.guard.take() {
                     g.finish(Code::Internal);
                 }
+                Poll::Ready(Some(Err(e)))
             }
             Poll::Ready(None) => {
                 if let Some(mut g) = this.guard.take() {
                     g.finish(Code::Ok);
                 }
+                Poll::Ready(None)
             }
-            Poll::Pending => {}
+            Poll::Pending => Poll::Pending,
         }
-        r
     }
 
     fn is_end_stream(&self) -> bool {
-        self.inner.is_end_stream()
+        self.inner.as_ref().is_none_or(|b| b.is_end_stream())
     }
 
     fn size_hint(&self) -> http_body::SizeHint {
-        self.inner.size_hint()
+        self.inner
+            .as_ref()
+            .map_or_else(|| http_body::SizeHint::with_exact(0), |b| b.size_hint())
     }
 }

@@ -6,6 +6,7 @@
 //! the model requests of all active decisions into one forward pass per request kind.
 
 pub mod config;
+pub mod connections;
 pub mod error;
 pub mod executor;
 pub mod layer;

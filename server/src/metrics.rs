@@ -5,7 +5,7 @@
 //! |---|---|---|---|
 //! | `lmap_requests_total` | counter | `rpc`, `code` | finished gRPC calls by method and status code (every call, including ones rejected by auth, decoding or size limits; `CANCELLED` when the client went away) |
 //! | `lmap_request_duration_seconds` | histogram | `rpc` | wall time of every gRPC call (streams: whole stream) |
-//! | `lmap_act_duration_seconds` | histogram | `outcome` (`ok`, `error`) | Act latency as the handler sees it (unary and stream) |
+//! | `lmap_act_duration_seconds` | histogram | `outcome` (`ok`, `error`, `cancelled`) | Act latency as the handler sees it (unary and stream; `cancelled`: the client went away first) |
 //! | `lmap_stream_messages_total` | counter | `kind` (`start`, `act`, `end`, `empty`), `code` | ActStream messages by kind and status |
 //! | `lmap_act_queue_seconds` | histogram | | arrival of an Act to the start of its search |
 //! | `lmap_act_search_seconds` | histogram | | search time of a decision |
@@ -32,9 +32,12 @@
 //! | `lmap_ready` | gauge | | 1 while health is SERVING (planner warm), else 0 |
 //! | `lmap_sessions_max` | gauge | | the open-episode limit (`--max-sessions`) |
 //! | `lmap_tree_nodes_max` | gauge | | the node limit of all trees (`--global-max-nodes`) |
+//! | `lmap_connections_open` | gauge | | open gRPC connections |
+//! | `lmap_connections_max` | gauge | | the connection limit in force (`--max-connections`, below `ulimit -n`) |
+//! | `lmap_connections_dropped_total` | counter | `reason` (`limit`, `handshake_timeout`) | connections closed by the server before any call |
+//! | `lmap_accept_errors_total` | counter | `listener` (`grpc`, `metrics`) | failed `accept` calls (e.g. out of descriptors; retried after a growing pause) |
 
 use std::convert::Infallible;
-use std::future::Future;
 use std::net::SocketAddr;
 use std::sync::OnceLock;
 use std::time::Duration;
@@ -46,6 +49,8 @@ use hyper::{Method, Request, Response, StatusCode};
 use hyper_util::rt::{TokioIo, TokioTimer};
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 use tokio::net::{TcpListener, TcpStream};
+
+use crate::connections::accept_loop;
 
 pub const REQUESTS: &str = "lmap_requests_total";
 pub const REQUEST_SECONDS: &str = "lmap_request_duration_seconds";
@@ -76,6 +81,10 @@ pub const BUILD_INFO: &str = "lmap_build_info";
 pub const READY: &str = "lmap_ready";
 pub const SESSIONS_MAX: &str = "lmap_sessions_max";
 pub const TREE_NODES_MAX: &str = "lmap_tree_nodes_max";
+pub const CONNECTIONS_OPEN: &str = "lmap_connections_open";
+pub const CONNECTIONS_MAX: &str = "lmap_connections_max";
+pub const CONNECTIONS_DROPPED: &str = "lmap_connections_dropped_total";
+pub const ACCEPT_ERRORS: &str = "lmap_accept_errors_total";
 
 /// Latency buckets, seconds: 50 µs to ~100 s, geometric ×1.5 (finer around 10–200 ms budgets).
 pub fn latency_buckets() -> Vec<f64> {
@@ -143,7 +152,11 @@ fn describe() {
     use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
     describe_counter!(REQUESTS, "Finished gRPC calls by method and status code");
     describe_histogram!(REQUEST_SECONDS, Unit::Seconds, "Wall time of gRPC calls");
-    describe_histogram!(ACT_SECONDS, Unit::Seconds, "Act latency");
+    describe_histogram!(
+        ACT_SECONDS,
+        Unit::Seconds,
+        "Act latency by outcome (ok, error, cancelled by the client)"
+    );
     describe_histogram!(QUEUE_SECONDS, Unit::Seconds, "Act arrival to search start");
     describe_histogram!(SEARCH_SECONDS, Unit::Seconds, "Search time per decision");
     describe_histogram!(ITERATIONS, "MCTS iterations per decision");
@@ -174,7 +187,7 @@ fn describe() {
 
 /// Serves `GET /metrics` (Prometheus text; any other path or method is 404) over HTTP/1.1 on
 /// `listener` until the task is dropped; also runs the recorder's upkeep. A failing accept
-/// (out of file descriptors, say) is retried with a growing pause and logged once per streak.
+/// (out of file descriptors, say) is retried with a growing pause ([`accept_loop`]).
 pub async fn serve_metrics(listener: TcpListener, handle: PrometheusHandle) {
     let upkeep = {
         let handle = handle.clone();
@@ -187,6 +200,7 @@ pub async fn serve_metrics(listener: TcpListener, handle: PrometheusHandle) {
         }))
     };
     accept_loop(
+        "metrics",
         || async { Some(listener.accept().await.map(|(sock, _)| sock)) },
         tokio::time::sleep,
         |sock| serve_connection(sock, handle.clone()),
@@ -206,63 +220,6 @@ struct AbortOnDrop(tokio::task::JoinHandle<()>);
 impl Drop for AbortOnDrop {
     fn drop(&mut self) {
         self.0.abort();
-    }
-}
-
-/// Accepts until `accept` yields None; after a failed accept, pauses for the next delay of a
-/// [`Backoff`] before trying again, so that a persistent error cannot spin.
-async fn accept_loop<S, A, AF, P, PF>(mut accept: A, mut pause: P, mut serve: impl FnMut(S))
-where
-    A: FnMut() -> AF,
-    AF: Future<Output = Option<std::io::Result<S>>>,
-    P: FnMut(Duration) -> PF,
-    PF: Future<Output = ()>,
-{
-    let mut backoff = Backoff::default();
-    while let Some(r) = accept().await {
-        match r {
-            Ok(sock) => {
-                if backoff.succeeded() {
-                    tracing::info!("metrics listener: accepting again");
-                }
-                serve(sock);
-            }
-            Err(e) => {
-                let (delay, first) = backoff.failed();
-                if first {
-                    tracing::warn!(
-                        error = %e,
-                        "metrics listener: accept failed; retrying with backoff (logged once until it recovers)"
-                    );
-                }
-                pause(delay).await;
-            }
-        }
-    }
-}
-
-/// Pause after the n-th consecutive failure: 5 ms, doubling, at most 1 s.
-#[derive(Debug, Default)]
-struct Backoff {
-    failures: u32,
-}
-
-impl Backoff {
-    const FIRST: Duration = Duration::from_millis(5);
-    const MAX: Duration = Duration::from_secs(1);
-
-    /// Records a failure: the pause before the next try, and whether it starts a streak.
-    fn failed(&mut self) -> (Duration, bool) {
-        let delay = Self::FIRST
-            .saturating_mul(1u32 << self.failures.min(16))
-            .min(Self::MAX);
-        self.failures = self.failures.saturating_add(1);
-        (delay, self.failures == 1)
-    }
-
-    /// Records a success; true if it ends a streak of failures.
-    fn succeeded(&mut self) -> bool {
-        std::mem::take(&mut self.failures) > 0
     }
 }
 
@@ -304,55 +261,6 @@ fn respond(req: &Request<Incoming>, handle: &PrometheusHandle) -> Response<Full<
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::collections::VecDeque;
-    use std::io::Error;
-
-    #[test]
-    fn the_pause_doubles_to_a_cap_and_a_success_resets_it() {
-        let mut b = Backoff::default();
-        let ms = |d: Duration| d.as_millis();
-        let first: Vec<(u128, bool)> = (0..10)
-            .map(|_| b.failed())
-            .map(|(d, f)| (ms(d), f))
-            .collect();
-        assert_eq!(
-            first,
-            vec![
-                (5, true),
-                (10, false),
-                (20, false),
-                (40, false),
-                (80, false),
-                (160, false),
-                (320, false),
-                (640, false),
-                (1000, false),
-                (1000, false)
-            ]
-        );
-        assert!(b.succeeded());
-        assert!(!b.succeeded());
-        assert_eq!(b.failed(), (Backoff::FIRST, true));
-    }
-
-    #[tokio::test]
-    async fn a_failing_accept_pauses_before_every_retry() {
-        let fail = || Err(Error::other("too many open files"));
-        let mut script: VecDeque<std::io::Result<u32>> =
-            VecDeque::from([fail(), fail(), fail(), Ok(1), fail(), Ok(2), Ok(3)]);
-        let (mut pauses, mut served) = (Vec::new(), Vec::new());
-        accept_loop(
-            || std::future::ready(script.pop_front()),
-            |d| {
-                pauses.push(d.as_millis());
-                std::future::ready(())
-            },
-            |s| served.push(s),
-        )
-        .await;
-        assert_eq!(pauses, vec![5, 10, 20, 5]);
-        assert_eq!(served, vec![1, 2, 3]);
-    }
 
     async fn get(addr: SocketAddr, path: &str) -> String {
         use tokio::io::{AsyncReadExt, AsyncWriteExt};

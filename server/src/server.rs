@@ -14,6 +14,7 @@ use tokio::net::TcpListener;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 
 use crate::config::ServerConfig;
+use crate::connections::ConnectionLimits;
 use crate::executor::{EvaluatorFactory, ExecState, Executor};
 use crate::layer::CountLayer;
 use crate::metrics as m;
@@ -330,18 +331,32 @@ pub async fn run(
             .tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))
             .map_err(|e| ServerError::Tls(e.to_string()))?;
     }
-    let reflection = if cfg.reflection {
+    // Reflection v1 and v1alpha (older grpcurl, Postman and many tools ask for v1alpha).
+    let reflection = || {
         tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-            .build_v1()
-            .ok()
-    } else {
-        None
     };
+    let (reflection_v1, reflection_v1alpha) = if cfg.reflection {
+        (
+            reflection().build_v1().ok(),
+            reflection().build_v1alpha().ok(),
+        )
+    } else {
+        (None, None)
+    };
+    let l = &cfg.limits;
+    let keepalive =
+        (l.keepalive_interval_s > 0).then(|| Duration::from_secs(l.keepalive_interval_s as u64));
     let router = builder
-        .layer(CountLayer)
+        // Dead peers are found by pings; headers up to the transport's limit reach the
+        // counting layer, which answers those over `max_metadata_bytes` itself.
+        .http2_keepalive_interval(keepalive)
+        .http2_keepalive_timeout(keepalive)
+        .http2_max_header_list_size(crate::config::MAX_HEADER_LIST_BYTES)
+        .layer(CountLayer::new(l.max_metadata_bytes as usize))
         .add_service(health)
-        .add_optional_service(reflection)
+        .add_optional_service(reflection_v1)
+        .add_optional_service(reflection_v1alpha)
         .add_service(planner);
     let (drain_tx, drain_rx) = tokio::sync::oneshot::channel::<()>();
     let draining = {
@@ -361,7 +376,14 @@ pub async fn run(
             let _ = drain_tx.send(());
         }
     };
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let incoming = crate::connections::incoming(
+        listener,
+        ConnectionLimits {
+            max_connections: cfg.limits.max_connections as usize,
+            handshake_timeout: Duration::from_millis(cfg.limits.handshake_timeout_ms as u64),
+        }
+        .within_fd_limit(),
+    );
     let serve = router.serve_with_incoming_shutdown(incoming, draining);
     tokio::pin!(serve);
     let drain_timeout = Duration::from_secs(cfg.drain_timeout_s);

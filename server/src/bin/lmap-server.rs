@@ -25,28 +25,23 @@ fn init_logging(cfg: &ServerConfig) {
     }
 }
 
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
+/// SIGTERM or SIGINT. Registered before the checkpoint loads, so that a signal during loading
+/// or warm-up is logged and stops the server like one that arrives later.
+fn shutdown_signal() -> anyhow::Result<impl std::future::Future<Output = ()>> {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut term = signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
+    let mut int = signal(SignalKind::interrupt()).context("installing the SIGINT handler")?;
+    Ok(async move {
+        tokio::select! {
+            _ = int.recv() => tracing::info!(signal = "SIGINT", "signal received"),
+            _ = term.recv() => tracing::info!(signal = "SIGTERM", "signal received"),
         }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => tracing::info!(signal = "SIGINT", "signal received"),
-        _ = term => tracing::info!(signal = "SIGTERM", "signal received"),
-    }
+    })
 }
 
 async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
+    let shutdown = shutdown_signal()?;
+    tokio::pin!(shutdown);
     let dir = cfg.checkpoint.clone().context("checkpoint is required")?;
     tracing::info!(config = ?cfg, "effective configuration");
     let backend = Backend::from_checkpoint_with(&dir, &cfg.executor)?;
@@ -78,9 +73,13 @@ async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
         "gRPC listening"
     );
     let running = server::spawn_on(cfg, backend, listener).await?;
-    let state = running.ready().await;
-    tracing::info!(state = ?state, "planner thread");
-    shutdown_signal().await;
+    tokio::select! {
+        state = running.ready() => {
+            tracing::info!(state = ?state, "planner thread");
+            shutdown.await;
+        }
+        () = &mut shutdown => tracing::info!("stopping during warm-up"),
+    }
     running.stop().await?;
     Ok(())
 }
