@@ -1445,7 +1445,7 @@ async fn soak(args: Args) -> anyhow::Result<Report> {
                 let client = client_sent.get(&k).copied().unwrap_or(0);
                 let server =
                     after.get(&k).copied().unwrap_or(0.0) - before.get(&k).copied().unwrap_or(0.0);
-                (client > 0 || server != 0.0).then(|| AccountRow {
+                (client > 0 || server != 0.0).then_some(AccountRow {
                     rpc: k.0,
                     code: k.1,
                     client,
