@@ -172,7 +172,10 @@ fn describe() {
     describe_counter!(SESSIONS_CLOSED, "Episodes closed by reason");
     describe_gauge!(TREE_NODES_TOTAL, "Nodes of all trees");
     // Counters of rare events exist from the start at 0, so that rates and alerts over them
-    // have a series before the first event.
+    // have a series before the first event; so do the gauges of what is open.
+    metrics::gauge!(SESSIONS_ACTIVE).set(0.0);
+    metrics::gauge!(TREE_NODES_TOTAL).set(0.0);
+    metrics::gauge!(CONNECTIONS_OPEN).set(0.0);
     metrics::counter!(EXECUTOR_RESTARTS).absolute(0);
     for place in ["search", "model"] {
         metrics::counter!(PANICS, "where" => place).absolute(0);

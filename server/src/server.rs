@@ -393,7 +393,11 @@ pub async fn run(
             let _ = drain_rx.await;
             tokio::time::sleep(drain_timeout).await;
         } => {
-            tracing::warn!(seconds = drain_timeout.as_secs(), "drain timeout: exiting with calls in flight");
+            tracing::warn!(
+                seconds = drain_timeout.as_secs(),
+                acts_in_flight = core.sessions.in_flight(),
+                "drain timeout: exiting with calls or connections still open"
+            );
             Ok(())
         }
     };
