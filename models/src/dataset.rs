@@ -456,6 +456,7 @@ impl TokenDataset {
             for i in traj {
                 starts.push(valid.len());
                 valid.push(true);
+                let row = rows.len();
                 rows.push((rtg[i] - normalizer.return_mean) / normalizer.return_std);
                 rows.extend(normalizer.normalize_obs(&data.observations[i * o..(i + 1) * o]));
                 rows.extend(
@@ -464,6 +465,20 @@ impl TokenDataset {
                         .enumerate()
                         .map(|(d, &x)| (x - normalizer.act_mean[d]) / normalizer.act_std[d]),
                 );
+                // Finite values can still leave f32's range once normalized (x − mean of two
+                // values near ±f32::MAX), and returns-to-go can sum past it: a token with Inf
+                // or NaN would poison training. Name the key and the step.
+                if let Some(c) = rows[row..].iter().position(|v| !v.is_finite()) {
+                    let (key, what) = match c {
+                        0 => ("rewards", "the discounted return-to-go"),
+                        c if c <= o => ("observations", "the value"),
+                        _ => ("actions", "the value"),
+                    };
+                    return Err(ModelError::Dataset(format!(
+                        "{key}: {what} at step {i} is not finite once normalized (beyond the \
+                         range of f32)"
+                    )));
+                }
             }
             rows.extend(std::iter::repeat_n(0.0, pad * width));
             valid.extend(std::iter::repeat_n(false, pad));

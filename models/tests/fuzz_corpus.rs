@@ -15,7 +15,7 @@ use lmap_models::checkpoint::{
 use lmap_models::fuzzing::{
     checkpoint_load, checkpoint_seeds, dataset_seeds, dataset_validate, tiny_manifest,
 };
-use lmap_models::{Checkpoint, ModelError};
+use lmap_models::{Checkpoint, EnvConfig, ModelError, RawDataset, TokenDataset};
 use tch::Device;
 
 fn corpus(target: &str) -> PathBuf {
@@ -92,6 +92,41 @@ fn a_manifest_larger_than_its_weights_is_rejected_before_building_it() {
                 "{msg}"
             ),
             other => panic!("width {width}: {other:?}"),
+        }
+    }
+}
+
+/// Found by `dataset_validate` (`regress-nonfinite-token`): finite values near ±f32::MAX passed
+/// validation, then normalized to ±Inf (x − mean overflows f32), as did returns-to-go summing past
+/// f32::MAX: tokens with Inf and NaN, named nowhere.
+#[test]
+fn values_that_overflow_once_normalized_are_rejected_naming_the_key() {
+    let env = EnvConfig {
+        env_id: "fuzz/Data-v0".into(),
+        macro_len: 1,
+        tokens_per_window: 2,
+        discount: 1.0,
+        termination_penalty: None,
+        max_path_length: 10,
+    };
+    let m = f32::MAX;
+    let data = |obs: Vec<f32>, rewards: Vec<f32>| RawDataset {
+        obs_dim: 1,
+        act_dim: 1,
+        actions: vec![0.0; obs.len()],
+        terminals: vec![false; obs.len()],
+        timeouts: vec![false; obs.len()],
+        observations: obs,
+        rewards,
+    };
+    for (raw, key) in [
+        (data(vec![m, -m, -m], vec![0.0; 3]), "observations: "),
+        (data(vec![0.0; 3], vec![m, m, 0.0]), "rewards: "),
+    ] {
+        raw.validate().unwrap();
+        match TokenDataset::new(&raw, &env) {
+            Err(ModelError::Dataset(msg)) => assert!(msg.starts_with(key), "{msg}"),
+            other => panic!("{key}{:?}", other.map(|t| t.len())),
         }
     }
 }
