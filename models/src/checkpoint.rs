@@ -487,22 +487,20 @@ pub fn parameter_counts(shape: TokenShape, model: &ModelConfig) -> (u128, u128) 
     (sum(&vqvae), sum(&prior))
 }
 
-/// Checks that `dir/name` is large enough for the `parameters` float32 values the manifest's
-/// network needs, before the network is built: a manifest describing a larger model than its
-/// weights is rejected without allocating it.
+/// Checks, before the network is built, that the tensors read from `name` come near the
+/// `parameters` values the manifest's network needs: a manifest describing a model far larger
+/// than its weights is rejected without allocating it (at most 4× the values read and a million
+/// more are built, so that a near miss still gets [`copy_named`]'s message naming the tensor).
 fn check_weights_size(
-    dir: &Path,
     name: &str,
     network: &str,
     parameters: u128,
+    loaded: &BTreeMap<String, Tensor>,
 ) -> Result<(), ModelError> {
-    let path = dir.join(name);
-    let bytes = std::fs::metadata(&path)
-        .map_err(|e| io_err(&path, "cannot stat", e))?
-        .len();
-    if parameters.saturating_mul(4) > bytes as u128 {
+    let values: u128 = loaded.values().map(|t| t.numel() as u128).sum();
+    if parameters > values.saturating_mul(4).saturating_add(1 << 20) {
         return Err(ModelError::Checkpoint(format!(
-            "{name}: {bytes} bytes cannot hold the manifest's {network} ({parameters} float32 \
+            "{name}: its {values} values cannot hold the manifest's {network} ({parameters} \
              parameters); the manifest's model sizes and the weights do not belong together"
         )));
     }
@@ -538,14 +536,18 @@ impl Checkpoint {
         }
         verify_file(dir, &manifest, VQVAE_FILE)?;
         verify_file(dir, &manifest, PRIOR_FILE)?;
+        // The files first (their size bounds what reading them allocates), then the networks,
+        // only when the files can hold them.
+        let vqvae_tensors = read_named_tensors(&dir.join(VQVAE_FILE), "weight file")?;
+        let prior_tensors = read_named_tensors(&dir.join(PRIOR_FILE), "weight file")?;
         let (vqvae_parameters, prior_parameters) =
             parameter_counts(manifest.shape, &manifest.model);
-        check_weights_size(dir, VQVAE_FILE, "VQ-VAE", vqvae_parameters)?;
-        check_weights_size(dir, PRIOR_FILE, "prior", prior_parameters)?;
+        check_weights_size(VQVAE_FILE, "VQ-VAE", vqvae_parameters, &vqvae_tensors)?;
+        check_weights_size(PRIOR_FILE, "prior", prior_parameters, &prior_tensors)?;
         let (mut vqvae_vs, vqvae) = new_vqvae(&manifest, device);
-        load_tensors(&mut vqvae_vs, &dir.join(VQVAE_FILE))?;
+        copy_named(&mut vqvae_vs, &vqvae_tensors, "", VQVAE_FILE, true)?;
         let (mut prior_vs, prior) = new_prior(&manifest, device);
-        load_tensors(&mut prior_vs, &dir.join(PRIOR_FILE))?;
+        copy_named(&mut prior_vs, &prior_tensors, "", PRIOR_FILE, true)?;
         Ok(Self {
             dir: dir.to_path_buf(),
             manifest,
