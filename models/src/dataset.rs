@@ -118,8 +118,15 @@ impl RawDataset {
             ModelError::Dataset(format!("{}: cannot open as HDF5: {e}", path.display()))
         })?;
         let dataset = |key: &str| {
-            file.dataset(key)
-                .map_err(|_| ModelError::Dataset(format!("{key}: missing from {}", path.display())))
+            file.dataset(key).map_err(|_| {
+                // A group (or another object) under a key that must be an array.
+                let what = if file.link_exists(key) {
+                    "not a dataset in"
+                } else {
+                    "missing from"
+                };
+                ModelError::Dataset(format!("{key}: {what} {}", path.display()))
+            })
         };
         let floats =
             |key: &str, want_rank: &[usize]| -> Result<(Vec<f32>, Vec<usize>), ModelError> {

@@ -131,6 +131,23 @@ fn values_that_overflow_once_normalized_are_rejected_naming_the_key() {
     }
 }
 
+/// Seen with `dataset_validate` (`gen-group-observations`): a group under a key that must be an
+/// array was reported as missing.
+#[test]
+fn a_group_where_an_array_belongs_is_named_as_such() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("data.h5");
+    let file = hdf5::File::create(&path).unwrap();
+    file.create_group("observations").unwrap();
+    drop(file);
+    match RawDataset::read_hdf5(&path, 10) {
+        Err(ModelError::Dataset(msg)) => {
+            assert!(msg.starts_with("observations: not a dataset in "), "{msg}")
+        }
+        other => panic!("{:?}", other.map(|d| d.len())),
+    }
+}
+
 /// `cargo test -p lmap-models --test fuzz_corpus -- --ignored write_seeds`: writes the
 /// generated seeds (`gen-*`) into the corpus directories.
 #[test]
