@@ -128,9 +128,28 @@ impl RawDataset {
                 ModelError::Dataset(format!("{key}: {what} {}", path.display()))
             })
         };
+        // A dataset's header can claim any shape; its values are allocated before they are read.
+        // Refuse shapes whose values could not come from this file even compressed 1024×
+        // (unwritten chunks read as fill values: a tiny file can claim terabytes).
+        let file_bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+        let plausible = |key: &str, ds: &hdf5::Dataset, value_bytes: u64| {
+            let values = ds
+                .shape()
+                .iter()
+                .try_fold(1u64, |n, &d| n.checked_mul(d as u64));
+            let limit = file_bytes.saturating_mul(1024).saturating_add(64 << 20);
+            match values.and_then(|n| n.checked_mul(value_bytes)) {
+                Some(b) if b <= limit => Ok(()),
+                _ => Err(ModelError::Dataset(format!(
+                    "{key}: shape {:?} claims more values than a {file_bytes}-byte file can hold",
+                    ds.shape()
+                ))),
+            }
+        };
         let floats =
             |key: &str, want_rank: &[usize]| -> Result<(Vec<f32>, Vec<usize>), ModelError> {
                 let ds = dataset(key)?;
+                plausible(key, &ds, 4)?;
                 let shape = ds.shape();
                 if !want_rank.contains(&shape.len()) {
                     return Err(ModelError::Dataset(format!(
@@ -144,6 +163,7 @@ impl RawDataset {
             };
         let flags = |key: &str| -> Result<Vec<bool>, ModelError> {
             let ds = dataset(key)?;
+            plausible(key, &ds, 4)?;
             let is_bool = matches!(
                 ds.dtype().and_then(|t| t.to_descriptor()),
                 Ok(hdf5::types::TypeDescriptor::Boolean)

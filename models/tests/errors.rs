@@ -193,3 +193,22 @@ fn missing_time_outs_are_synthesized() {
     // Every 50 steps, restarting after the terminal at 119.
     assert_eq!(at, vec![49, 99, 169]);
 }
+
+#[test]
+fn an_hdf5_dataset_claiming_more_values_than_the_file_holds_is_refused_before_reading() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("d.hdf5");
+    // A chunked dataset never written: its header claims 2^36 × 4 floats in a file of kilobytes
+    // (found by the dataset_validate fuzzer as an allocation abort).
+    write_raw_hdf5(&path, |f| {
+        f.unlink("observations").unwrap();
+        f.new_dataset::<f32>()
+            .chunk((1024, 4))
+            .shape((1usize << 36, 4))
+            .create("observations")
+            .unwrap();
+    });
+    let e = read_err(&path);
+    assert!(e.contains("observations: shape"), "{e}");
+    assert!(e.contains("more values than"), "{e}");
+}
