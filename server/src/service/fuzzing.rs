@@ -358,8 +358,8 @@ fn act(core: &Core, req: proto::ActRequest, open_first: bool) {
     }
     let bad = invalid_act_fields(core, &req, open);
     let id = req.episode_id.clone();
-    let timeout = Some(Duration::from_millis(50));
-    let r = now(core.act(req, timeout, Instant::now()));
+    // No grpc-timeout: a deadline would make the answer depend on how busy the machine is.
+    let r = now(core.act(req, None, Instant::now()));
     let e = match r {
         Ok(resp) => panic!("an Act was answered with no planner thread: {resp:?}"),
         Err(e) => e,
