@@ -14,6 +14,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 
 t, cap = sys.argv[1], int(sys.argv[2])
 rounds = int(sys.argv[3]) if len(sys.argv) > 3 else 3
@@ -28,10 +29,13 @@ env = dict(os.environ, LD_LIBRARY_PATH=lib)
 binary = f'{root}/target/x86_64-unknown-linux-gnu/release/{t}'
 
 
+scratch = tempfile.mkdtemp(prefix=f'pick-seeds-{t}-')
+
+
 def merge():
-    init = f'/tmp/init-{t}'
+    init = os.path.join(scratch, 'init')
     shutil.rmtree(init, ignore_errors=True); shutil.copytree(corpus, init)
-    ctl = f'/tmp/ctl-{t}'
+    ctl = os.path.join(scratch, 'ctl')
     if os.path.exists(ctl): os.remove(ctl)
     subprocess.run(['nice', '-n', '10', binary, '-merge=1', f'-merge_control_file={ctl}', '-rss_limit_mb=4096', init, work],
                    env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

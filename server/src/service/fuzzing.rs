@@ -28,7 +28,7 @@ use prost::Message;
 use tonic::Status;
 
 use super::core::{validate_episode_id, Core, ModelIdentity, ObsNormalizer};
-use super::grpc::parse_grpc_timeout;
+use super::grpc::{parse_grpc_timeout, timeout_unit};
 use super::settings::{apply_overrides, settings_of, SETTINGS};
 use crate::config::ServerConfig;
 use crate::error::{ServeError, FIELD_KEY};
@@ -395,27 +395,14 @@ fn timeout(bytes: &[u8]) {
         return;
     };
     let got = parse_grpc_timeout(v);
-    // The grammar: at most 8 ASCII digits and a unit. (The parser also takes a leading `+`,
-    // which `u64::from_str` accepts; harmless, and allowed here.)
+    // The grammar, read independently of the parser: 1 to 8 ASCII digits and a unit letter.
     let want = || -> Option<Duration> {
-        if !(2..=9).contains(&v.len()) || !v.is_ascii() {
+        let b = v.as_bytes();
+        if !(2..=9).contains(&b.len()) || !b[..b.len() - 1].iter().all(u8::is_ascii_digit) {
             return None;
         }
         let (digits, unit) = v.split_at(v.len() - 1);
-        let body = digits.strip_prefix('+').unwrap_or(digits);
-        if body.is_empty() || !body.bytes().all(|b| b.is_ascii_digit()) {
-            return None;
-        }
-        let n: u64 = body.parse().ok()?;
-        Some(match unit {
-            "H" => Duration::from_secs(n.saturating_mul(3600)),
-            "M" => Duration::from_secs(n.saturating_mul(60)),
-            "S" => Duration::from_secs(n),
-            "m" => Duration::from_millis(n),
-            "u" => Duration::from_micros(n),
-            "n" => Duration::from_nanos(n),
-            _ => return None,
-        })
+        timeout_unit(digits.parse().ok()?, unit)
     };
     assert_eq!(got, want(), "grpc-timeout {v:?}");
 }

@@ -31,13 +31,20 @@ impl PlannerService {
     }
 }
 
-/// Parses a `grpc-timeout` header value (`<digits><H|M|S|m|u|n>`).
+/// Parses a `grpc-timeout` header value (`<1 to 8 ASCII digits><H|M|S|m|u|n>`).
 pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
-    if v.len() < 2 || v.len() > 9 {
+    if !(2..=9).contains(&v.len()) || !v.is_ascii() {
         return None;
     }
     let (digits, unit) = v.split_at(v.len() - 1);
-    let n: u64 = digits.parse().ok()?;
+    if !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    timeout_unit(digits.parse().ok()?, unit)
+}
+
+/// `n` of a `grpc-timeout` unit, None for an unknown unit.
+pub fn timeout_unit(n: u64, unit: &str) -> Option<Duration> {
     Some(match unit {
         "H" => Duration::from_secs(n.saturating_mul(3600)),
         "M" => Duration::from_secs(n.saturating_mul(60)),
@@ -240,6 +247,15 @@ impl Planner for PlannerService {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn grpc_timeouts_parse_only_digits_and_a_unit() {
+        assert_eq!(parse_grpc_timeout("100m"), Some(Duration::from_millis(100)));
+        assert_eq!(parse_grpc_timeout("2S"), Some(Duration::from_secs(2)));
+        for bad in ["5é", "+5S", "5", "S", "123456789S", "5x", "-5m"] {
+            assert_eq!(parse_grpc_timeout(bad), None, "{bad:?}");
+        }
+    }
 
     #[test]
     fn a_stream_of_ever_new_episode_ids_keeps_a_bounded_order_map() {
