@@ -14,6 +14,7 @@ use common::*;
 use lmap_server::proto::{self, stream_request::Request as Rq, stream_response::Response as Rs};
 use tokio::io::AsyncWriteExt;
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
+use tonic::transport::Channel;
 use tonic::Code;
 
 /// Sends the bytes of a message as they are, so that a test can send what no encoder makes.
@@ -54,13 +55,16 @@ impl Codec for RawCodec {
     }
 }
 
-async fn raw_call(addr: std::net::SocketAddr, path: &'static str, body: Vec<u8>) -> tonic::Status {
-    let ch = tonic::transport::Channel::from_shared(format!("http://{addr}"))
+/// A channel to the server (tests that need more than the planner client).
+async fn channel(addr: std::net::SocketAddr) -> Result<Channel, tonic::transport::Error> {
+    Channel::from_shared(format!("http://{addr}"))
         .unwrap()
         .connect()
         .await
-        .unwrap();
-    let mut grpc = tonic::client::Grpc::new(ch);
+}
+
+async fn raw_call(addr: std::net::SocketAddr, path: &'static str, body: Vec<u8>) -> tonic::Status {
+    let mut grpc = tonic::client::Grpc::new(channel(addr).await.unwrap());
     grpc.ready().await.unwrap();
     grpc.unary(
         tonic::Request::new(body),
@@ -133,12 +137,7 @@ async fn a_request_that_cannot_be_decoded_is_invalid_argument_and_counted() {
     );
     assert_eq!(after - before, 1.0);
     // The same inside a stream: the stream ends with INVALID_ARGUMENT, not INTERNAL.
-    let ch = tonic::transport::Channel::from_shared(format!("http://{}", t.running.addr))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let mut grpc = tonic::client::Grpc::new(ch);
+    let mut grpc = tonic::client::Grpc::new(channel(t.running.addr).await.unwrap());
     grpc.ready().await.unwrap();
     // StreamRequest field 3 (act) holding the undecodable ActRequest.
     let bad = vec![0x1a, 0x04, 0x0a, 0x02, 0xff, 0xfe];
@@ -222,11 +221,7 @@ async fn slow_loris_connections_are_closed_and_real_clients_get_through() {
     let t0 = Instant::now();
     let info = loop {
         let attempt = tokio::time::timeout(Duration::from_secs(2), async {
-            let ch = tonic::transport::Channel::from_shared(format!("http://{addr}"))
-                .unwrap()
-                .connect()
-                .await
-                .ok()?;
+            let ch = channel(addr).await.ok()?;
             proto::planner_client::PlannerClient::new(ch)
                 .get_model_info(proto::GetModelInfoRequest {})
                 .await
@@ -401,11 +396,7 @@ async fn the_advertised_candidate_limit_is_the_accepted_one() {
 async fn reflection_answers_v1_and_v1alpha() {
     use tonic_reflection::pb::{v1, v1alpha};
     let t = start(test_config()).await;
-    let ch = tonic::transport::Channel::from_shared(format!("http://{}", t.running.addr))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
+    let ch = channel(t.running.addr).await.unwrap();
     let mut a = v1::server_reflection_client::ServerReflectionClient::new(ch.clone());
     let req = v1::ServerReflectionRequest {
         host: String::new(),
