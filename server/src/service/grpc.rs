@@ -75,14 +75,14 @@ struct EpisodeOrder {
 
 impl EpisodeOrder {
     /// Registers a message of `id`: what it must wait for, and the sender that marks it done.
-    fn follow(&mut self, id: &str) -> (Option<oneshot::Receiver<()>>, Option<oneshot::Sender<()>>) {
+    fn follow(&mut self, id: &str) -> (Option<oneshot::Receiver<()>>, oneshot::Sender<()>) {
         if self.last.len() >= 4 * STREAM_IN_FLIGHT {
             // A finished (or abandoned) message's receiver is closed or holds its signal.
             self.last
                 .retain(|_, rx| matches!(rx.try_recv(), Err(oneshot::error::TryRecvError::Empty)));
         }
         let (tx, rx) = oneshot::channel();
-        (self.last.insert(id.to_string(), rx), Some(tx))
+        (self.last.insert(id.to_string(), rx), tx)
     }
 
     #[cfg(test)]
@@ -208,8 +208,8 @@ impl Planner for PlannerService {
                     // an invalid one is answered with its error without waiting for anything.
                     let id =
                         stream_episode(&msg).filter(|id| validate_episode_id(id, max_id).is_ok());
-                    let (prev, done) = match id {
-                        Some(id) => episodes.follow(id),
+                    let (prev, done) = match id.map(|id| episodes.follow(id)) {
+                        Some((prev, done)) => (prev, Some(done)),
                         None => (None, None),
                     };
                     let core = core.clone();
@@ -267,8 +267,8 @@ mod tests {
             // Messages finish (their done fires) except a few that stay in flight.
             if i % 1000 == 0 {
                 running.push(done);
-            } else if let Some(d) = done {
-                let _ = d.send(());
+            } else {
+                let _ = done.send(());
             }
         }
         assert!(order.len() <= 4 * STREAM_IN_FLIGHT + 1, "{}", order.len());
