@@ -6,7 +6,9 @@
 #   bash scripts/sac_queue.sh "ENV_ID:RUN_NAME:STEPS ..."
 #   e.g. bash scripts/sac_queue.sh "lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0:500000"
 # Run directories go to runs/RUN_NAME (model, replay buffer, actors, progress.jsonl); copy the
-# actors and progress.jsonl into client-py/policies/RUN_NAME to commit them.
+# actors and progress.jsonl into client-py/policies/RUN_NAME to commit them, and model.zip into
+# client-py/policies/RUN_NAME/resume/ so that a new machine resumes the run (without the replay
+# buffer, which is too large to commit: sac.py refills it with the current policy).
 set -euo pipefail
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 [ $# -eq 1 ] || { echo "usage: $0 \"ENV_ID:RUN_NAME:STEPS ...\"" >&2; exit 2; }
@@ -14,6 +16,16 @@ for item in $1; do
   IFS=: read -r env name steps <<<"$item"
   [ -n "$env" ] && [ -n "$name" ] && [ -n "$steps" ] || { echo "bad queue item '$item'" >&2; exit 2; }
   echo "$(date -u +%T) sac $env -> runs/$name (to $steps steps)"
+  # A new machine has no runs/: start from the committed resume point, if there is one.
+  committed=client-py/policies/$name
+  if [ ! -f "runs/$name/model.zip" ] && [ -f "$committed/resume/model.zip" ]; then
+    mkdir -p "runs/$name/actors"
+    cp "$committed/resume/model.zip" "runs/$name/model.zip"
+    cp "$committed"/actors/*.npz "runs/$name/actors/" 2>/dev/null || true
+    [ -f "$committed/progress.jsonl" ] && cp "$committed/progress.jsonl" "runs/$name/"
+    [ -f "$committed/config.json" ] && cp "$committed/config.json" "runs/$name/"
+    echo "$(date -u +%T) resuming $name from $committed/resume/model.zip"
+  fi
   nice -n 19 .venv/bin/python -m lmap_client.collect train-sac --env "$env" --run-dir "runs/$name" \
     --steps "$steps" --seed 0
 done

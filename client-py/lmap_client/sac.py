@@ -2,7 +2,9 @@
 
 Resumable: every ``--checkpoint-every`` steps it writes the SB3 model and replay buffer (to resume),
 a small numpy actor (``actors/step_NNNNNNNN.npz``, kept for dataset rebuilding) and one JSON line of
-evaluation results to ``progress.jsonl``. Running the same command again continues where it stopped.
+evaluation results to ``progress.jsonl``. Running the same command again continues where it stopped;
+with only ``model.zip`` (a committed resume point, the buffer being too large to commit) it goes on
+from the networks with a buffer refilled by the current policy.
 Needs the ``train`` extra (torch and stable-baselines3); one torch thread, since two threads on two
 shared cores are many times slower.
 """
@@ -51,6 +53,22 @@ def evaluate_actor(policy: ActorPolicy, env_id: str, episodes: int, seed: int) -
     return EvalResult(det, sto, lengths)
 
 
+def refill_replay_buffer(model, env, steps: int, seed: int) -> None:  # type: ignore[no-untyped-def]
+    """Adds ``steps`` transitions of the model's sampled policy to its (empty) replay buffer, stored
+    as SB3 stores its own (scaled actions; a time-limit end is not a terminal)."""
+    obs, _ = env.reset(seed=seed)
+    for _ in range(steps):
+        action, _ = model.predict(obs, deterministic=False)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        done = terminated or truncated
+        info = {"TimeLimit.truncated": truncated and not terminated}
+        model.replay_buffer.add(obs[None], next_obs[None], model.policy.scale_action(action)[None],
+                                np.array([reward]), np.array([done]), [info])
+        obs = next_obs
+        if done:
+            obs, _ = env.reset()
+
+
 def train_sac(env_id: str, run_dir: Path, total_steps: int, seed: int, checkpoint_every: int,
               eval_episodes: int, learning_starts: int) -> None:
     import torch
@@ -68,6 +86,13 @@ def train_sac(env_id: str, run_dir: Path, total_steps: int, seed: int, checkpoin
         model = SAC.load(model_path, env=env, device="cpu")
         model.load_replay_buffer(buffer_path)
         print(f"resuming {run_dir} at step {model.num_timesteps}", flush=True)
+    elif model_path.exists():
+        # A committed model without its replay buffer (too large to commit): a new machine goes
+        # on from the networks and optimiser state, with a buffer refilled by the current policy.
+        model = SAC.load(model_path, env=env, device="cpu")
+        refill_replay_buffer(model, env, learning_starts, seed=seed + model.num_timesteps)
+        print(f"resuming {run_dir} at step {model.num_timesteps} without its replay buffer: "
+              f"refilled {learning_starts} transitions with the current policy", flush=True)
     else:
         model = SAC("MlpPolicy", env, seed=seed, learning_starts=learning_starts, device="cpu", verbose=0)
         (run_dir / "config.json").write_text(json.dumps({
