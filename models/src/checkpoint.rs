@@ -109,7 +109,10 @@ pub struct Manifest {
     /// Free text: where the data came from, what the model is for.
     #[serde(default)]
     pub notes: String,
-    /// Precision the server runs this checkpoint at unless told otherwise.
+    /// Precision the model was validated at (its model card's measurements), not the precision
+    /// the CPU must run: the server's `precision = auto` (its default) picks f32 or bf16 by the
+    /// CPU and a warm-up measurement ([`crate::precision`]), and f32, the reference, is always
+    /// valid. Absent in a manifest: f32.
     #[serde(default)]
     pub precision: crate::inference::Precision,
     /// Validation of the VQ-VAE (absent when trained without a validation split).

@@ -9,7 +9,8 @@
 //!   computed once and every row extends it from its cached keys and values;
 //! - **duplicate merging**: identical rows (a peaked prior samples the same outcome repeatedly)
 //!   are computed once and copied back;
-//! - **bf16**: the matrix products' weights and inputs in bfloat16 (AMX on this CPU); layer norms,
+//! - **bf16**: the matrix products' weights and inputs in bfloat16 (fast on CPUs with AMX-BF16 or
+//!   AVX512-BF16, emulated and slow elsewhere; [`crate::precision`] decides); layer norms,
 //!   attention, residuals, softmax and all values the search uses are float32.
 //!
 //! The passes themselves are [`crate::engine`]'s.
@@ -26,7 +27,8 @@ use crate::checkpoint::Checkpoint;
 use crate::engine::{keep_freed_memory, Cache, FusedDecoder, FusedPrior};
 use crate::ModelError;
 
-/// Numeric precision of inference.
+/// Numeric precision of inference. What the server runs is configured as a
+/// [`crate::precision::PrecisionSetting`] (`auto` by default).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
@@ -152,34 +154,44 @@ fn pick<T: Copy>(src: &[T], width: usize, index: &[usize]) -> Vec<T> {
 }
 
 impl InferenceModel {
-    /// Default options, at the precision the checkpoint's manifest asks for.
+    /// Default options (f32, the reference). The server picks its precision with
+    /// [`crate::precision::resolve`].
     pub fn new(checkpoint: Checkpoint) -> Self {
-        let precision = checkpoint.manifest.precision;
-        Self::with_options(
-            checkpoint,
-            InferenceOptions {
-                precision,
-                ..Default::default()
-            },
-        )
+        Self::with_options(checkpoint, InferenceOptions::default())
     }
 
     pub fn with_options(mut checkpoint: Checkpoint, options: InferenceOptions) -> Self {
         keep_freed_memory();
         checkpoint.vqvae_vs.freeze();
         checkpoint.prior_vs.freeze();
-        let kind = match options.precision {
-            Precision::F32 => Kind::Float,
-            Precision::Bf16 => Kind::BFloat16,
-        };
-        let prior = FusedPrior::new(&checkpoint.prior, kind);
-        let decoder = FusedDecoder::new(&checkpoint.vqvae, kind);
+        let (prior, decoder) = Self::engine(&checkpoint, options.precision);
         Self {
             checkpoint,
             options,
             prior,
             decoder,
             counters: Cell::new(WorkCounters::default()),
+        }
+    }
+
+    /// The engine's copies of the weights at `precision`.
+    fn engine(checkpoint: &Checkpoint, precision: Precision) -> (FusedPrior, FusedDecoder) {
+        let kind = match precision {
+            Precision::F32 => Kind::Float,
+            Precision::Bf16 => Kind::BFloat16,
+        };
+        (
+            FusedPrior::new(&checkpoint.prior, kind),
+            FusedDecoder::new(&checkpoint.vqvae, kind),
+        )
+    }
+
+    /// Rebuilds the engine's copies of the weights at `precision` (nothing when it is the current
+    /// one).
+    pub fn set_precision(&mut self, precision: Precision) {
+        if precision != self.options.precision {
+            (self.prior, self.decoder) = Self::engine(&self.checkpoint, precision);
+            self.options.precision = precision;
         }
     }
 
@@ -194,6 +206,10 @@ impl InferenceModel {
     }
     pub fn reset_counters(&self) {
         self.counters.set(WorkCounters::default());
+    }
+    /// Puts back counters read before work that should not count (the precision measurement).
+    pub(crate) fn set_counters(&self, c: WorkCounters) {
+        self.counters.set(c);
     }
     fn count(&self, rows: usize, prior: usize, decoder: usize) {
         let mut c = self.counters.get();

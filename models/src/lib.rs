@@ -11,6 +11,7 @@ pub mod engine;
 pub mod fuzzing;
 pub mod inference;
 pub mod measure;
+pub mod precision;
 pub mod prior;
 pub mod synthetic;
 pub mod train;

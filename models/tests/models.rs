@@ -473,3 +473,68 @@ fn the_inference_engine_matches_the_training_graph() {
         }
     }
 }
+
+#[test]
+fn precision_resolution_builds_the_chosen_precision_and_measurement_leaves_the_model_as_it_was() {
+    use lmap_models::inference::{InferenceOptions, Precision};
+    use lmap_models::measure::hopper_manifest;
+    use lmap_models::precision::{measure, resolve, CpuBf16, PrecisionSetting};
+    let untrained = || {
+        Checkpoint::untrained(
+            hopper_manifest(lmap_models::ModelConfig::cpu()),
+            Device::Cpu,
+        )
+    };
+    let none = CpuBf16::default();
+    // No native bf16: auto is f32 without measuring; an explicit bf16 is obeyed with a warning.
+    let (model, r) = resolve(
+        PrecisionSetting::Auto,
+        none,
+        untrained().unwrap(),
+        InferenceOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(
+        (model.options.precision, r.precision),
+        (Precision::F32, Precision::F32)
+    );
+    assert!(r.timings.is_none());
+    let (mut model, r) = resolve(
+        PrecisionSetting::Fixed(Precision::Bf16),
+        none,
+        untrained().unwrap(),
+        InferenceOptions {
+            chunk_rows: 64,
+            ..InferenceOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(model.options.precision, Precision::Bf16);
+    assert_eq!(model.options.chunk_rows, 64);
+    assert!(r.warning.is_some());
+    // The measurement runs both precisions and puts the model back, counters included.
+    let states = vec![0.25f32; 2 * model.obs_dim()];
+    let before = model.code_probs(&states).unwrap();
+    let counters = model.counters();
+    let t = measure(&mut model).unwrap();
+    assert!(t.f32_ms.is_finite() && t.f32_ms > 0.0, "{t:?}");
+    assert!(t.bf16_ms.is_finite() && t.bf16_ms > 0.0, "{t:?}");
+    assert_eq!(model.options.precision, Precision::Bf16);
+    assert_eq!(model.counters(), counters);
+    assert_eq!(model.code_probs(&states).unwrap(), before);
+    // Auto on a CPU reported as native measures and takes one of the two.
+    let amx = CpuBf16 {
+        amx_bf16: true,
+        avx512_bf16: false,
+    };
+    let (model, r) = resolve(
+        PrecisionSetting::Auto,
+        amx,
+        untrained().unwrap(),
+        InferenceOptions::default(),
+    )
+    .unwrap();
+    assert!(r.timings.is_some(), "{r:?}");
+    assert_eq!(model.options.precision, r.precision);
+    assert!(r.reason.contains("ms vs"), "{}", r.reason);
+}
