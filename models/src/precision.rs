@@ -2,10 +2,12 @@
 //! native bf16 support, and the short warm-up measurement that `auto` decides by.
 //!
 //! `auto` (the server's default) runs bf16 only where both hold: the CPU multiplies bf16 natively
-//! (AMX-BF16 or AVX512-BF16; elsewhere MKL's bf16 products are emulated and many times slower
-//! than f32) and one round of the model's own forward passes at representative batches is faster
-//! in bf16 than in f32 on the calling thread. Otherwise f32, the reference. An explicit `f32` or
-//! `bf16` is obeyed; `bf16` without native support comes with a warning.
+//! (AMX-BF16 or AVX512-BF16) and one round of the model's own forward passes at representative
+//! batches is faster in bf16 than in f32 on the calling thread. Otherwise f32, the reference.
+//! Without native bf16 the products are emulated: on an AVX2-only AMD EPYC the engine's bf16
+//! decisions measured no faster than f32 and libtorch's bf16 matmul ran at 1 GFLOP/s against 80
+//! for f32 (`lmap-bench speedup`), so bf16 there only costs accuracy. An explicit `f32` or `bf16`
+//! is obeyed; `bf16` without native support comes with a warning.
 //!
 //! The manifest's `precision` is what the model was validated at, not what the CPU must run: it
 //! plays no part here.
@@ -148,8 +150,9 @@ pub fn choose<E>(
             Precision::Bf16,
             (!cpu.native()).then(|| {
                 format!(
-                    "bf16 on a CPU with {}: its matrix products are emulated and run far slower \
-                     than f32 (precision = auto or f32 would be faster)",
+                    "bf16 on a CPU with {}: its matrix products are emulated, no faster than f32 \
+                     and possibly much slower, at bf16's lower accuracy (precision = auto or f32 \
+                     runs f32)",
                     cpu.describe()
                 )
             }),
