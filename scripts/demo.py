@@ -80,6 +80,8 @@ def main() -> None:
         print(f"demo: serving {info.model_name or args.checkpoint} for {info.env_id} "
               f"(obs {info.obs_dim}, act {info.act_dim}, macro {info.macro_len}, {info.precision}, "
               f"digest {info.model_digest[:19]}…)")
+        if info.precision_reason:
+            print(f"demo: precision {info.precision}: {info.precision_reason}")
         print(f"demo: {args.episodes} episodes of {args.env}, {args.workers} at a time, budget {args.budget_ms} ms "
               "per decision, polling control (the first action of each planned macro)")
         cfg = FarmConfig(env_id=args.env, policy="lmap", episodes=args.episodes, workers=args.workers,

@@ -1,6 +1,7 @@
 """The lmap rows of docs/results.md for one checkpoint: the server's defaults, ``compat = official`` and
 the no-search ablation, each over the same episodes (env seeds SEED..SEED+n-1), served by the real
-server binary in bf16.
+server binary at its default precision (``auto``: bf16 only where the CPU has AMX-BF16/AVX512-BF16 and
+it measures faster; the recorded rows were served in bf16 on AMX, ``--precision bf16`` forces it).
 
     python scripts/eval_lmap.py --checkpoint runs/ckpt-currency --out runs/eval/currency-s0
 
@@ -32,7 +33,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--budget-ms", type=int, default=100)
-    parser.add_argument("--precision", default="bf16")
+    parser.add_argument("--precision", default="auto", choices=["auto", "f32", "bf16"],
+                        help="lmap-server --precision (default: the server's, auto)")
     parser.add_argument("--server-bin", default=str(ROOT / "target/release/lmap-server"))
     parser.add_argument("--planner", action="append", default=[], metavar="KEY=VALUE",
                         help="a server-wide planner default (lmap-server --planner), e.g. support_penalty=1")

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use clap::{Parser, ValueEnum};
 use serde::{Deserialize, Serialize};
 
+use lmap_models::precision::PrecisionSetting;
 use lmap_planner::PlannerConfig;
 
 /// A secret string: `Debug` and `Serialize` print `<redacted>`.
@@ -158,8 +159,10 @@ pub struct ExecutorConfig {
     /// libtorch intra-op threads of the planner thread. One: two spinning OpenMP threads on
     /// two shared cores are many times slower than one.
     pub intra_op_threads: u32,
-    /// Inference precision, "f32" or "bf16"; unset: the checkpoint manifest's.
-    pub precision: Option<String>,
+    /// Inference precision: "auto" (bf16 where the CPU has AMX-BF16 or AVX512-BF16 and a warm-up
+    /// measurement on the model finds it faster, else f32), "f32" or "bf16". The manifest's
+    /// `precision` only says what the model was validated at.
+    pub precision: String,
 }
 
 impl Default for ExecutorConfig {
@@ -171,7 +174,7 @@ impl Default for ExecutorConfig {
             min_margin_ms: 0.5,
             warmup: true,
             intra_op_threads: 1,
-            precision: None,
+            precision: "auto".into(),
         }
     }
 }
@@ -377,7 +380,8 @@ pub struct Args {
     /// libtorch intra-op threads of the planner thread [default: 1].
     #[arg(long, env = "LMAP_INTRA_OP_THREADS")]
     pub intra_op_threads: Option<u32>,
-    /// Inference precision, f32 or bf16 [default: the checkpoint manifest's].
+    /// Inference precision: auto (bf16 only where the CPU has AMX-BF16/AVX512-BF16 and it
+    /// measures faster on the model), f32 or bf16 [default: auto].
     #[arg(long, env = "LMAP_PRECISION")]
     pub precision: Option<String>,
     /// Skip the warm-up forward passes.
@@ -464,8 +468,8 @@ impl ServerConfig {
             queue_capacity => executor.queue_capacity,
             intra_op_threads => executor.intra_op_threads,
         );
-        if a.precision.is_some() {
-            self.executor.precision = a.precision.clone();
+        if let Some(p) = &a.precision {
+            self.executor.precision = p.clone();
         }
         if a.checkpoint.is_some() {
             self.checkpoint = a.checkpoint.clone();
@@ -500,10 +504,11 @@ impl ServerConfig {
         if !(1..=64).contains(&x.intra_op_threads) {
             return Err(invalid("executor.intra_op_threads", "must lie in 1..=64"));
         }
-        if let Some(p) = &x.precision {
-            if lmap_models::inference::Precision::parse(p).is_err() {
-                return Err(invalid("executor.precision", "must be f32 or bf16"));
-            }
+        if PrecisionSetting::parse(&x.precision).is_err() {
+            return Err(invalid(
+                "executor.precision",
+                format!("must be {}", PrecisionSetting::EXPECTED),
+            ));
         }
         let l = &self.limits;
         if l.min_budget_ms == 0 {
@@ -628,5 +633,39 @@ mod tests {
         };
         let cfg = ServerConfig::load(&args).expect("--max-tree-nodes 3000 alone is valid");
         assert_eq!(cfg.planner.max_nodes, 3000);
+    }
+
+    #[test]
+    fn precision_defaults_to_auto_and_a_bad_value_names_the_field() {
+        let args = Args {
+            checkpoint: Some("ckpt".into()),
+            ..Args::default()
+        };
+        let cfg = ServerConfig::load(&args).unwrap();
+        assert_eq!(cfg.executor.precision, "auto");
+        for p in ["auto", "f32", "bf16"] {
+            let args = Args {
+                precision: Some(p.into()),
+                ..args.clone()
+            };
+            assert_eq!(ServerConfig::load(&args).unwrap().executor.precision, p);
+        }
+        let args = Args {
+            precision: Some("fp16".into()),
+            ..args
+        };
+        let e = ServerConfig::load(&args).unwrap_err().to_string();
+        assert!(
+            e.contains("executor.precision") && e.contains("must be auto, f32 or bf16"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_config_file_without_precision_is_auto_and_an_old_one_keeps_its_value() {
+        let cfg: ServerConfig = toml::from_str("[executor]\nwarmup = false\n").unwrap();
+        assert_eq!(cfg.executor.precision, "auto");
+        let cfg: ServerConfig = toml::from_str("[executor]\nprecision = \"bf16\"\n").unwrap();
+        assert_eq!(cfg.executor.precision, "bf16");
     }
 }

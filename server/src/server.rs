@@ -60,22 +60,27 @@ pub enum ServerError {
 
 impl Backend {
     /// Loads a checkpoint directory (validated against its manifest) for CPU inference with one
-    /// intra-op thread at the manifest's precision.
+    /// intra-op thread at the default precision (`auto`).
     pub fn from_checkpoint(dir: &Path) -> Result<Backend, ServerError> {
         Self::from_checkpoint_with(dir, &crate::config::ExecutorConfig::default())
     }
 
-    /// As [`Backend::from_checkpoint`], with the executor's threads and precision.
+    /// As [`Backend::from_checkpoint`], with the executor's threads and precision. The precision
+    /// is resolved here ([`lmap_models::precision::resolve`]; `auto` may time a few forward passes
+    /// of each precision), on a thread with the planner thread's libtorch settings, so that
+    /// `GetModelInfo` can report it before the planner thread starts.
     pub fn from_checkpoint_with(
         dir: &Path,
         exec: &crate::config::ExecutorConfig,
     ) -> Result<Backend, ServerError> {
-        use lmap_models::inference::{InferenceOptions, Precision};
+        use lmap_models::inference::InferenceOptions;
+        use lmap_models::precision::{self, CpuBf16, PrecisionSetting};
         use lmap_models::{Checkpoint, InferenceModel};
         let err = |e: lmap_models::ModelError| ServerError::Checkpoint {
             path: dir.display().to_string(),
             message: e.to_string(),
         };
+        let setting = PrecisionSetting::parse(&exec.precision).map_err(err)?;
         let ckpt = Checkpoint::load(dir, tch::Device::Cpu).map_err(err)?;
         let digest = ckpt.digest().map_err(err)?;
         let man = ckpt.manifest.clone();
@@ -104,36 +109,58 @@ impl Backend {
             .file_name()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_else(|| man.env.env_id.clone());
-        let precision = match &exec.precision {
-            Some(p) => Precision::parse(p).map_err(err)?,
-            None => man.precision,
-        };
         let threads = exec.intra_op_threads.max(1) as usize;
+        let options = InferenceOptions::default();
+        // libtorch's thread count is a per-thread setting: measure where it is the planner's.
+        let (model, resolved) = std::thread::scope(|s| {
+            s.spawn(move || {
+                lmap_models::set_threads(threads);
+                let _guard = tch::no_grad_guard();
+                precision::resolve(setting, CpuBf16::detect(), ckpt, options)
+            })
+            .join()
+        })
+        .map_err(|_| ServerError::Checkpoint {
+            path: dir.display().to_string(),
+            message: "the precision measurement panicked".into(),
+        })?
+        .map_err(err)?;
+        if let Some(t) = resolved.timings {
+            tracing::info!(
+                f32_ms = t.f32_ms,
+                bf16_ms = t.bf16_ms,
+                "precision warm-up measured"
+            );
+        }
+        if let Some(w) = &resolved.warning {
+            tracing::warn!(precision = resolved.precision.name(), "{w}");
+        }
+        let precision = resolved.precision;
         let identity = ModelIdentity {
             env_id: man.env.env_id.clone(),
             name,
             digest,
             precision: precision.name().into(),
+            precision_reason: resolved.reason,
         };
         let path = dir.to_path_buf();
-        let mut first = Some(ckpt);
+        let mut first = Some(model);
         let factory: EvaluatorFactory = Box::new(move || {
             // A per-thread setting of libtorch, so it is made on the planner thread.
             lmap_models::set_threads(threads);
-            let ckpt = match first.take() {
-                Some(c) => c,
-                None => Checkpoint::load(&path, tch::Device::Cpu).map_err(|e| e.to_string())?,
-            };
             let _guard = tch::no_grad_guard();
-            Ok(Box::new(crate::model::ModelEvaluator::new(
-                InferenceModel::with_options(
-                    ckpt,
+            let model = match first.take() {
+                Some(m) => m,
+                // A rebuild (after a panic): the precision already chosen.
+                None => InferenceModel::with_options(
+                    Checkpoint::load(&path, tch::Device::Cpu).map_err(|e| e.to_string())?,
                     InferenceOptions {
                         precision,
-                        ..Default::default()
+                        ..options
                     },
                 ),
-            )) as Box<dyn Evaluator>)
+            };
+            Ok(Box::new(crate::model::ModelEvaluator::new(model)) as Box<dyn Evaluator>)
         });
         Ok(Backend {
             spec,

@@ -31,6 +31,10 @@ async fn model_info_reports_sizes_defaults_and_limits() {
     );
     assert_eq!(info.env_id, "fake/random-world");
     assert_eq!(info.model_digest, "sha256:fake");
+    assert_eq!(
+        (info.precision.as_str(), info.precision_reason.as_str()),
+        ("f32", "fake: configured")
+    );
     let d = info.planner_defaults.unwrap();
     assert_eq!(d.iterations, Some(20));
     assert_eq!(d.root_candidates, Some(16));

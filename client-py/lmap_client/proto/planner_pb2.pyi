@@ -11,7 +11,7 @@ class GetModelInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("env_id", "obs_dim", "act_dim", "macro_len", "codebook_size", "model_digest", "model_name", "planner_defaults", "limits", "server_version", "precision")
+    __slots__ = ("env_id", "obs_dim", "act_dim", "macro_len", "codebook_size", "model_digest", "model_name", "planner_defaults", "limits", "server_version", "precision", "precision_reason")
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     OBS_DIM_FIELD_NUMBER: _ClassVar[int]
     ACT_DIM_FIELD_NUMBER: _ClassVar[int]
@@ -23,6 +23,7 @@ class ModelInfo(_message.Message):
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
+    PRECISION_REASON_FIELD_NUMBER: _ClassVar[int]
     env_id: str
     obs_dim: int
     act_dim: int
@@ -34,7 +35,8 @@ class ModelInfo(_message.Message):
     limits: Limits
     server_version: str
     precision: str
-    def __init__(self, env_id: _Optional[str] = ..., obs_dim: _Optional[int] = ..., act_dim: _Optional[int] = ..., macro_len: _Optional[int] = ..., codebook_size: _Optional[int] = ..., model_digest: _Optional[str] = ..., model_name: _Optional[str] = ..., planner_defaults: _Optional[_Union[PlannerSettings, _Mapping]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., server_version: _Optional[str] = ..., precision: _Optional[str] = ...) -> None: ...
+    precision_reason: str
+    def __init__(self, env_id: _Optional[str] = ..., obs_dim: _Optional[int] = ..., act_dim: _Optional[int] = ..., macro_len: _Optional[int] = ..., codebook_size: _Optional[int] = ..., model_digest: _Optional[str] = ..., model_name: _Optional[str] = ..., planner_defaults: _Optional[_Union[PlannerSettings, _Mapping]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., server_version: _Optional[str] = ..., precision: _Optional[str] = ..., precision_reason: _Optional[str] = ...) -> None: ...
 
 class PlannerSettings(_message.Message):
     __slots__ = ("root_candidates", "root_keep_ratio", "outcome_samples", "codes_per_state", "keep_ratio", "depth", "iterations", "exploration", "widening_alpha", "widening_epsilon", "leaf_parallelism", "selection", "compat", "widening", "parallel_expansion", "no_search", "tree_discount", "reroot_tolerance")

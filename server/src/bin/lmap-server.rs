@@ -53,6 +53,7 @@ async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
         macro_len = backend.spec.macro_len,
         codebook_size = backend.spec.codebook_size,
         precision = %backend.identity.precision,
+        precision_reason = backend.identity.precision_reason.as_str(),
         "checkpoint loaded"
     );
     if cfg.metrics {

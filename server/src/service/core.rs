@@ -28,8 +28,10 @@ pub struct ModelIdentity {
     pub name: String,
     /// sha256 of manifest and weights.
     pub digest: String,
-    /// "f32" or "bf16".
+    /// "f32" or "bf16": what inference runs at.
     pub precision: String,
+    /// Why that precision (`auto: CPU has no AMX-BF16/AVX512-BF16`, `configured: precision = f32`).
+    pub precision_reason: String,
 }
 
 /// Observation normalizer: z-scores raw observations (None in the backend = identity).
@@ -152,6 +154,7 @@ impl Core {
             }),
             server_version: format!("lmap-server/{}", env!("CARGO_PKG_VERSION")),
             precision: self.identity.precision.clone(),
+            precision_reason: self.identity.precision_reason.clone(),
         }
     }
 

@@ -155,6 +155,7 @@ fn core(first: u8) -> Core {
         name: "fuzz".into(),
         digest: "sha256:fuzz".into(),
         precision: "f32".into(),
+        precision_reason: "fuzz".into(),
     };
     let core = Core::new(
         cfg,

@@ -73,6 +73,7 @@ pub fn fake_backend(knobs: Arc<Knobs>) -> Backend {
             name: "fake".into(),
             digest: "sha256:fake".into(),
             precision: "f32".into(),
+            precision_reason: "fake: configured".into(),
         },
         normalizer: None,
         factory: Box::new(move || {
