@@ -1,11 +1,13 @@
 //! The CPU a benchmark runs on, and the official planner's latency measured on it.
 
-/// The CPU this runs on: `/proc/cpuinfo`'s model name and its AMX / AVX-512 flags.
+use lmap_models::precision::CpuBf16;
+
+/// The CPU this runs on: `/proc/cpuinfo`'s model name and AVX-512F flag, and the native bf16
+/// instructions as the server's `precision = auto` detects them (CPUID).
 #[derive(Debug, Clone, Default)]
 pub(crate) struct CpuId {
     pub(crate) model: String,
-    pub(crate) amx_bf16: bool,
-    pub(crate) avx512_bf16: bool,
+    pub(crate) bf16: CpuBf16,
     pub(crate) avx512f: bool,
 }
 
@@ -23,8 +25,7 @@ impl CpuId {
         let has = |f: &str| flags.split_whitespace().any(|x| x == f);
         CpuId {
             model: field("model name"),
-            amx_bf16: has("amx_bf16"),
-            avx512_bf16: has("avx512_bf16"),
+            bf16: CpuBf16::detect(),
             avx512f: has("avx512f"),
         }
     }
@@ -32,8 +33,8 @@ impl CpuId {
     pub(crate) fn describe(&self) -> String {
         let mut flags = Vec::new();
         for (on, name) in [
-            (self.amx_bf16, "amx_bf16"),
-            (self.avx512_bf16, "avx512_bf16"),
+            (self.bf16.amx_bf16, "amx_bf16"),
+            (self.bf16.avx512_bf16, "avx512_bf16"),
             (self.avx512f, "avx512f"),
         ] {
             if on {
@@ -62,7 +63,7 @@ pub(crate) struct OfficialReference {
 pub(crate) const OFFICIAL_REFERENCES: [OfficialReference; 2] = [
     OfficialReference {
         cpu: "Intel Xeon with AVX-512 and AMX",
-        matches: |c| c.amx_bf16,
+        matches: |c| c.bf16.amx_bf16,
         latency: &[
             ((512, 2), 0.590),
             ((512, 3), 3.893),
@@ -74,9 +75,7 @@ pub(crate) const OFFICIAL_REFERENCES: [OfficialReference; 2] = [
     },
     OfficialReference {
         cpu: "Intel(R) Xeon(R) Processor @ 2.00GHz, AVX-512F, no AMX",
-        matches: |c| {
-            c.model == "Intel(R) Xeon(R) Processor @ 2.00GHz" && !c.amx_bf16 && !c.avx512_bf16
-        },
+        matches: |c| c.model == "Intel(R) Xeon(R) Processor @ 2.00GHz" && !c.bf16.native(),
         latency: &[
             ((128, 2), 0.192),
             ((128, 3), 0.870),

@@ -80,7 +80,9 @@ enum Command {
         /// Wall-clock cap per configuration, seconds (at least two decisions are timed).
         #[arg(long, default_value_t = 20.0)]
         max_seconds: f64,
-        /// Only these configuration steps (1 = fp32 same work … 5 = budget-aware), e.g. for profiling.
+        /// Only these configuration steps (1 = fp32 same work … 5 = budget-aware bf16,
+        /// 6 = budget-aware fp32, 7 = the server default: budget-aware at the precision
+        /// `precision = auto` picks), e.g. for profiling.
         #[arg(long, value_delimiter = ',')]
         only: Vec<usize>,
         #[command(flatten)]

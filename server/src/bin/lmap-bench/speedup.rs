@@ -7,6 +7,7 @@ use lmap_models::checkpoint::Checkpoint;
 use lmap_models::config::ModelConfig;
 use lmap_models::inference::{InferenceOptions, Precision};
 use lmap_models::measure::hopper_manifest;
+use lmap_models::precision::{resolve, PrecisionSetting};
 use lmap_models::transformer::block_flops_per_token;
 use lmap_models::InferenceModel;
 use lmap_planner::{decide, Compat, EpisodeSearch, Evaluator, PlannerConfig};
@@ -94,10 +95,36 @@ pub(crate) fn steps(depth: u32, lean: Lean) -> Vec<Step> {
         Step {
             name: "+ budget-aware expansion",
             options: bf16,
+            planner: lean.clone(),
+        },
+        Step {
+            name: "budget-aware, fp32",
+            options: merged,
             planner: lean,
         },
     ]
 }
+
+/// The server's defaults: the budget-aware step at the precision `precision = auto` resolves to.
+pub(crate) fn server_default(depth: u32, lean: Lean, precision: Precision) -> Step {
+    let budget_aware = steps(depth, lean)
+        .pop()
+        .expect("the budget-aware fp32 step");
+    Step {
+        name: match precision {
+            Precision::F32 => "server default: auto=f32",
+            Precision::Bf16 => "server default: auto=bf16",
+        },
+        options: InferenceOptions {
+            precision,
+            ..budget_aware.options
+        },
+        planner: budget_aware.planner,
+    }
+}
+
+/// Step number of [`server_default`] (after the [`steps`]), for `--only`.
+const SERVER_DEFAULT: usize = 7;
 
 pub(crate) fn speedup_bench(
     widths: &[usize],
@@ -123,6 +150,19 @@ pub(crate) fn speedup_bench(
     }
     for &width in widths {
         let model = official_model(width);
+        // The server's resolution of `precision = auto`, on this model's shapes and this thread.
+        let auto = if only.is_empty() || only.contains(&SERVER_DEFAULT) {
+            let ckpt = Checkpoint::untrained(hopper_manifest(model.clone()), Device::Cpu)?;
+            let (_, r) = resolve(
+                PrecisionSetting::Auto,
+                cpu.bf16,
+                ckpt,
+                InferenceOptions::default(),
+            )?;
+            Some(r)
+        } else {
+            None
+        };
         let peak32 = matmul_peak(512, width as i64);
         let peak16 = matmul_peak_bf16(512, width as i64);
         let e = width as f64;
@@ -132,6 +172,13 @@ pub(crate) fn speedup_bench(
             + 2.0 * (11.0 + model.code_dim as f64) * e
             + 2.0 * e * 22.0;
         println!("\n== width {width} (4 layers, K 512): matmul peak fp32 {peak32:.0} GFLOP/s, bf16 {peak16:.0} GFLOP/s ([512×{width}]×[{width}×{}])", 4 * width);
+        if let Some(r) = &auto {
+            println!(
+                "server default precision (auto): {} — {}",
+                r.precision.name(),
+                r.reason
+            );
+        }
         println!(
             "{:>2} {:<26} | {:>8} {:>8} {:>8} | {:>8} {:>9} {:>7} {:>6} | {:>9} {:>9} | {:>7}",
             "D",
@@ -148,7 +195,12 @@ pub(crate) fn speedup_bench(
             "× official"
         );
         for &depth in depths {
-            for (i, step) in steps(depth, lean).into_iter().enumerate() {
+            let mut rows = steps(depth, lean);
+            debug_assert_eq!(rows.len() + 1, SERVER_DEFAULT);
+            if let Some(r) = &auto {
+                rows.push(server_default(depth, lean, r.precision));
+            }
+            for (i, step) in rows.into_iter().enumerate() {
                 if !only.is_empty() && !only.contains(&(i + 1)) {
                     continue;
                 }
