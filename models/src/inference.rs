@@ -46,15 +46,6 @@ impl Precision {
             Precision::Bf16 => "bf16",
         }
     }
-    pub fn parse(s: &str) -> Result<Self, ModelError> {
-        match s {
-            "f32" => Ok(Precision::F32),
-            "bf16" => Ok(Precision::Bf16),
-            other => Err(ModelError::Config(format!(
-                "precision: {other:?}, expected f32 or bf16"
-            ))),
-        }
-    }
 }
 
 /// How the model does its work; none of these change what it computes beyond float rounding.
