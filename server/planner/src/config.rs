@@ -105,8 +105,8 @@ pub struct PlannerConfig {
     pub tree_discount: f32,
     /// Iteration cap per decision (the first iteration expands the root).
     pub iterations: u32,
-    /// Leaves selected per round (with virtual loss) and expanded in one batch. 1 = sequential
-    /// MCTS.
+    /// Leaves selected per round (with virtual loss) and expanded in one batch, counted in leaves
+    /// of the paper's size (see [`PlannerConfig::round_leaves`]). 1 = sequential MCTS.
     pub leaf_batch: u32,
     /// Virtual visits added per pending selection (in visit units), each valued at the lowest q
     /// seen in the tree.
@@ -292,6 +292,16 @@ impl PlannerConfig {
         } else {
             self.codes_per_state
         }
+    }
+
+    /// Leaves a round selects: `leaf_batch` leaves of the paper's size (B·N = 16·4 decode rows
+    /// each), fewer when each leaf needs more rows, so that a round of heavy settings costs the
+    /// model about what a default round does and one decision cannot hold a pass for long.
+    pub fn round_leaves(&self) -> u32 {
+        const PAPER_LEAF_ROWS: u64 = 16 * 4;
+        let per_leaf = (self.online_codes() as u64 * self.outcome_samples as u64).max(1);
+        let leaves = self.leaf_batch as u64 * PAPER_LEAF_ROWS / per_leaf;
+        leaves.clamp(1, self.leaf_batch as u64) as u32
     }
 
     /// Most chance children one expansion can create.

@@ -498,20 +498,26 @@ fn drive_timed(
 }
 
 #[test]
-fn a_tight_deadline_reduces_depth_and_still_answers() {
+fn a_level_that_does_not_fit_is_expanded_online_at_full_depth() {
     let (world, config) = small_random();
     let clock = ManualClock::new();
     let mut ev = WorldEvaluator::new(world);
     let mut s = EpisodeSearch::with_clock(ev.spec(), config, 1, Box::new(clock.clone())).unwrap();
     let obs = [0.0, 0.25, -0.5];
-    // Level 0 (64 rows) takes ~3 ms of model time; level 1 (~512 rows) is estimated at ~24 ms.
+    // Level 0 (64 rows) takes ~3 ms of model time; level 1 (~512 rows) is estimated at ~24 ms,
+    // past the 10 ms deadline: the leaf rounds expand what they can of it instead of the tree
+    // stopping at depth 1.
     s.begin_decision(&obs, Some(clock.now() + Duration::from_millis(10)), None, 0)
         .unwrap();
     let d = drive_timed(&mut ev, &mut s, &clock);
-    assert_eq!(d.stats.depth_built, 1);
-    assert!(d.stats.depth_reduced && d.stats.budget_cut);
-    assert_eq!(d.stats.iterations, 1);
-    assert_eq!(d.stats.model_calls.total_calls(), 3);
+    assert!(d.stats.prebuild_cut && d.stats.budget_cut, "{:?}", d.stats);
+    assert_eq!(
+        d.stats.depth_built, 3,
+        "the search may still descend to depth D-1"
+    );
+    assert!(d.stats.iterations > 1, "{:?}", d.stats);
+    assert!(d.stats.online_expansions >= 1, "{:?}", d.stats);
+    assert!(d.stats.model_calls.total_calls() > 3);
     assert_eq!(d.action.len(), 2);
     assert!(d.stats.model_time >= Duration::from_millis(3));
 
@@ -519,7 +525,7 @@ fn a_tight_deadline_reduces_depth_and_still_answers() {
     let now = clock.now();
     s.begin_decision(&obs, Some(now), None, 0).unwrap();
     let d = drive_timed(&mut ev, &mut s, &clock);
-    assert_eq!(d.stats.depth_built, 1);
+    assert_eq!(d.stats.iterations, 1);
     assert!(d.stats.budget_cut);
 }
 
@@ -684,4 +690,33 @@ fn bad_inputs_and_protocol_errors_name_the_problem() {
     assert!(matches!(err, PlannerError::Response(_)), "{err}");
     assert!(!s.in_progress());
     assert!(matches!(s.poll(None), Err(PlannerError::Protocol(_))));
+}
+
+#[test]
+fn the_best_decision_so_far_counts_the_iterations_done() {
+    let (world, config) = small_random();
+    let mut ev = WorldEvaluator::new(world);
+    let mut s =
+        EpisodeSearch::with_clock(ev.spec(), config, 3, Box::new(ManualClock::new())).unwrap();
+    s.begin_decision(&[0.1, 0.2, 0.3], None, Some(50), 0)
+        .unwrap();
+    let mut resp = None;
+    for _ in 0..40 {
+        match s.poll(resp.take()).unwrap() {
+            Poll::NeedModel(req) => resp = Some(ev.evaluate(&req).unwrap()),
+            Poll::Done(_) => panic!("50 iterations took fewer than 40 model calls"),
+        }
+    }
+    let so_far = s.best_so_far().expect("the root is expanded");
+    assert!(so_far.stats.iterations >= 2, "{:?}", so_far.stats);
+    loop {
+        match s.poll(resp.take()).unwrap() {
+            Poll::NeedModel(req) => resp = Some(ev.evaluate(&req).unwrap()),
+            Poll::Done(d) => {
+                assert_eq!(d.stats.iterations, 50);
+                assert!(so_far.stats.iterations < 50);
+                break;
+            }
+        }
+    }
 }

@@ -3,14 +3,15 @@
 //!
 //! An [`ExpansionBatch`] expands several states with three model calls: sample codes from
 //! p(z|s), sample outcomes from p(z'|z,s), decode every (s, z, z') row; then it stores one table
-//! per state. Pre-construction runs one batch per level on the frontier of the level above.
+//! per state. Pre-construction runs one batch per level on the frontier of the level above, while
+//! the next level is expected to fit the deadline; the levels it leaves are expanded online.
 
 use std::collections::HashSet;
 use std::time::{Duration, Instant};
 
 use super::walk::Walk;
 use super::{Await, Flow, Step};
-use crate::config::{PlannerConfig, SupportMeasure};
+use crate::config::{Compat, PlannerConfig, SupportMeasure};
 use crate::error::PlannerError;
 use crate::model::{DecodedBatch, ModelRequest, ModelResponse, ModelSpec};
 use crate::sampling;
@@ -337,9 +338,17 @@ impl Walk<'_> {
             };
             let batch = ExpansionBatch::new(uncached, n_codes, Some(keep));
             if at.level > 0 && !self.level_fits(batch.decode_rows(n_out)) {
-                self.ctx.stats.depth_reduced = true;
-                self.ctx.stats.budget_cut = true;
-                return Ok(self.start_search(at.level));
+                self.ctx.stats.prebuild_cut = true;
+                // `compat = official` searches the levels built, as the official planner,
+                // which builds every level first. Otherwise the depth stays: the leaf rounds
+                // expand this level's states online, the most promising first, as far as the
+                // deadline lets them.
+                let levels = if self.config.compat == Compat::Official {
+                    at.level
+                } else {
+                    depth
+                };
+                return Ok(self.start_search(levels));
             }
             let started = self.clock.now();
             let req = batch.request(self.states, n_out);
@@ -377,7 +386,9 @@ impl Walk<'_> {
     }
 
     /// Whether a level of `rows` decode rows is expected to finish before the deadline: the
-    /// last level's wall time scaled linearly by rows (conservative on batched hardware).
+    /// last level's wall time scaled linearly by rows. Under load that wall time holds other
+    /// episodes' work too, so the estimate errs high; a miss only moves the level's work into
+    /// the leaf rounds, which stop at the deadline.
     fn level_fits(&self, rows: usize) -> bool {
         let now = self.clock.now();
         let Some(deadline) = self.ctx.deadline else {

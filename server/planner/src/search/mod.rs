@@ -150,8 +150,8 @@ impl EpisodeSearch {
 
     /// Starts a decision for the normalized observation `obs` ([obs_dim]).
     ///
-    /// - `deadline`: stop iterating at this instant (pre-construction reduces its depth when
-    ///   its estimate does not fit); None = no wall-clock limit.
+    /// - `deadline`: stop iterating at this instant (pre-construction leaves a level to the
+    ///   online expansion when its estimate does not fit); None = no wall-clock limit.
     /// - `iteration_cap`: overrides `config.iterations`.
     /// - `executed_actions`: how many primitive actions of the previous decision's macro were
     ///   executed since (0 for the first call of an episode). Re-rooting is tried only when it
@@ -321,7 +321,7 @@ impl EpisodeSearch {
         let m = self.tables.macro0(ch.entry).to_vec();
         let mut stats = self
             .current_ctx()
-            .map(|c| c.stats.clone())
+            .map(|c| decide::final_stats(c, self.clock.now()))
             .unwrap_or_default();
         decide::fill_tree_stats(Some(tree), &self.tables, &mut stats);
         Some(Decision {
@@ -331,6 +331,13 @@ impl EpisodeSearch {
             expected_return: ch.q as f32,
             stats,
         })
+    }
+
+    /// Whether [`EpisodeSearch::best_so_far`] has an answer (the root is expanded), without
+    /// building it.
+    pub fn has_answer(&self) -> bool {
+        self.current_tree()
+            .is_some_and(|t| decide::best_root_child(t).is_some())
     }
 
     /// Advances the decision. Pass None on the first call after `begin_decision`, then the

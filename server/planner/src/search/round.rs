@@ -1,5 +1,5 @@
-//! The leaf round of the MCTS iterations (leaf parallelism): select up to `leaf_batch` leaves
-//! under virtual loss, widen the chance nodes that widen (outcome probs, then one decode), expand
+//! The leaf round of the MCTS iterations (leaf parallelism): select up to `round_leaves` leaves
+//! (`leaf_batch`, fewer for heavy settings) under virtual loss, widen the chance nodes that widen (outcome probs, then one decode), expand
 //! the uncached leaves in one batch, back every leaf up. One function per stage.
 
 use std::collections::HashSet;
@@ -114,7 +114,7 @@ pub(super) fn undo_virtual_loss<'a>(tree: &mut Tree, paths: impl Iterator<Item =
 impl Walk<'_> {
     /// Selects the round's leaves; the decision when there is none left to select.
     pub(super) fn select_leaves(&mut self, mut round: Round) -> Result<Flow, PlannerError> {
-        let p = self.config.leaf_batch as usize;
+        let p = self.config.round_leaves() as usize;
         // Collisions end the round after `p` of them: the virtual loss steers later selections
         // elsewhere, but a narrow tree can keep hitting the same leaf.
         let mut collisions = 0;

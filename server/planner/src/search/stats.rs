@@ -72,9 +72,10 @@ pub struct SearchStats {
     pub cached_states: u32,
     /// Levels available to the search (pre-constructed or reused); max depth = this − 1.
     pub depth_built: u32,
-    /// The deadline made pre-construction stop before `depth` levels.
-    pub depth_reduced: bool,
-    /// The deadline stopped the search before the iteration cap (or reduced the depth).
+    /// The deadline made pre-construction stop before its levels; the search expanded the rest
+    /// online.
+    pub prebuild_cut: bool,
+    /// The deadline stopped the search before the iteration cap.
     pub budget_cut: bool,
     /// The node budget stopped the search.
     pub node_budget_hit: bool,

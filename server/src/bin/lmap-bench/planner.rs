@@ -105,7 +105,7 @@ pub(crate) fn planner_bench(
             };
             let mut within = 0;
             let mut lat = Vec::new();
-            let mut reduced = 0;
+            let mut prebuild_cut = 0;
             let mut iters = Vec::new();
             let n = if preset == "paper" {
                 budget_decisions.min(10)
@@ -129,12 +129,12 @@ pub(crate) fn planner_bench(
                 if e <= Duration::from_millis(budget_ms + 2) {
                     within += 1;
                 }
-                reduced += d.stats.depth_reduced as usize;
+                prebuild_cut += d.stats.prebuild_cut as usize;
                 iters.push(d.stats.iterations as f64);
             }
             lat.sort_by(|a, b| a.total_cmp(b));
             println!(
-                "  budget {budget_ms:>3} ms: {within}/{n} within +2 ms ({:.0} %), p50 {:.1} ms, p99 {:.1} ms, depth reduced in {reduced}, mean iterations {:.1}",
+                "  budget {budget_ms:>3} ms: {within}/{n} within +2 ms ({:.0} %), p50 {:.1} ms, p99 {:.1} ms, pre-construction cut in {prebuild_cut}, mean iterations {:.1}",
                 100.0 * within as f64 / n as f64,
                 percentile(&lat, 0.5) * 1e3,
                 percentile(&lat, 0.99) * 1e3,
