@@ -15,7 +15,7 @@ use lmap_planner::{
     Poll, RequestKind,
 };
 use lmap_server::config::{ExecutorConfig, ServerConfig};
-use lmap_server::executor::{plan_batches, ActJob, Executor, Pending};
+use lmap_server::executor::{plan_batches, ActJob, Executor, Pending, Priority};
 use lmap_server::sessions::SearchSlot;
 
 const SPEC: ModelSpec = ModelSpec {
@@ -148,6 +148,11 @@ fn reference(max_rows: usize, base: Instant) -> (Vec<(RequestKind, usize)>, Vec<
                     rows: r.rows(o),
                     done: sims[i].done,
                     deadline: sims[i].deadline,
+                    priority: if sims[i].search.has_answer() {
+                        Priority::Normal
+                    } else {
+                        Priority::Urgent
+                    },
                 }
             })
             .collect();

@@ -1,12 +1,16 @@
 //! Which pending model requests go into which forward pass: a pure function of the requests'
-//! kinds, sizes and deadlines and of the row limit, so that it can be tested (and the planner
-//! thread's passes checked against it) without a model, a thread or a clock.
+//! kinds, sizes, deadlines and priorities and of the row limit, so that it can be tested (and
+//! the planner thread's passes checked against it) without a model, a thread or a clock.
 //!
-//! Per request kind, one pass: the requests sorted by hard deadline (earliest first, ties in
-//! the order given), each contributing the rows it still needs until the pass holds
-//! `max_rows`; a request that does not fit whole gives a slice and waits for the next pass
-//! for the rest. `max_rows == 0` turns merging off: the earliest request of each kind alone,
-//! whole.
+//! Per request kind, one pass of at most `max_rows` rows, filled by [`Priority`]: urgent requests
+//! first (their search has no answer yet), earliest hard deadline first, but at most half of the
+//! pass while normal requests wait, so that a heavy root expansion cannot stall everyone else's
+//! search; then the normal requests, earliest deadline first, each with at most half of the pass
+//! while another waits (then the rest by deadline); room either class leaves goes to the other; doomed requests (they cannot finish before their deadline even alone) get only what is
+//! left, so that work the deadline will throw away never delays work it will not. Each request
+//! contributes the rows it still needs as one contiguous slice; a request that does not fit
+//! whole waits for the next pass for the rest. `max_rows == 0` turns merging off: the first
+//! request of each kind in that order alone, whole.
 
 use std::collections::BTreeMap;
 use std::ops::Range;
@@ -25,6 +29,19 @@ pub struct Pending {
     pub done: usize,
     /// Its call's hard deadline: earlier deadlines go first.
     pub deadline: Instant,
+    /// Its class.
+    pub priority: Priority,
+}
+
+/// A pending request's class, in the order passes serve them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Priority {
+    /// Its search cannot answer yet (the root is not expanded).
+    Urgent,
+    /// Its search can answer; more rows make it better.
+    Normal,
+    /// Its rows cannot all be evaluated before its deadline, even alone.
+    Doomed,
 }
 
 impl Pending {
@@ -48,7 +65,8 @@ pub struct Slice {
 pub struct Pass {
     /// The kind of every request in it.
     pub kind: RequestKind,
-    /// The slices, in the order they are concatenated (earliest deadline first).
+    /// The slices, in the order they are concatenated (by priority, each class earliest
+    /// deadline first).
     pub slices: Vec<Slice>,
 }
 
@@ -57,6 +75,100 @@ impl Pass {
     pub fn rows(&self) -> usize {
         self.slices.iter().map(|s| s.rows.len()).sum()
     }
+}
+
+/// Gives each request of `order` (all of one class) what it still needs, in order, until `room`
+/// rows are given; `take` holds what each was given so far. Returns the rows given.
+fn fill(pending: &[Pending], order: &[usize], take: &mut [usize], mut room: usize) -> usize {
+    let start = room;
+    for (&i, t) in order.iter().zip(take.iter_mut()) {
+        if room == 0 {
+            break;
+        }
+        let more = (pending[i].remaining() - *t).min(room);
+        *t += more;
+        room -= more;
+    }
+    start - room
+}
+
+/// As [`fill`], each request given at most `cap` rows.
+fn fill_capped(
+    pending: &[Pending],
+    order: &[usize],
+    take: &mut [usize],
+    mut room: usize,
+    cap: usize,
+) -> usize {
+    let start = room;
+    for (&i, t) in order.iter().zip(take.iter_mut()) {
+        let more = (pending[i].remaining() - *t)
+            .min(cap.saturating_sub(*t))
+            .min(room);
+        *t += more;
+        room -= more;
+    }
+    start - room
+}
+
+/// The rows of one kind's pass, by priority, each class in deadline order.
+fn plan_kind(pending: &[Pending], mut idx: Vec<usize>, max_rows: usize) -> Vec<Slice> {
+    // Stable: equal keys keep the order given.
+    idx.sort_by_key(|&i| (pending[i].priority, pending[i].deadline));
+    if max_rows == 0 {
+        return idx
+            .first()
+            .map(|&i| Slice {
+                request: i,
+                rows: pending[i].done..pending[i].rows,
+            })
+            .into_iter()
+            .collect();
+    }
+    let class = |c: Priority| -> Vec<usize> {
+        idx.iter()
+            .copied()
+            .filter(|&i| pending[i].priority == c)
+            .collect()
+    };
+    let (urgent, normal, doomed) = (
+        class(Priority::Urgent),
+        class(Priority::Normal),
+        class(Priority::Doomed),
+    );
+    let demand: usize = normal.iter().map(|&i| pending[i].remaining()).sum();
+    let urgent_room = if normal.is_empty() {
+        max_rows
+    } else {
+        (max_rows / 2).max(max_rows.saturating_sub(demand))
+    };
+    let mut take_u = vec![0; urgent.len()];
+    let mut take_n = vec![0; normal.len()];
+    let mut take_d = vec![0; doomed.len()];
+    let mut used = fill(pending, &urgent, &mut take_u, urgent_room);
+    // One decision's rows per pass are bounded while others wait, so that a big level or
+    // round near its deadline cannot hold every pass (the rest of the pass still goes by
+    // deadline).
+    let share = if normal.len() > 1 {
+        max_rows / 2
+    } else {
+        max_rows
+    };
+    used += fill_capped(pending, &normal, &mut take_n, max_rows - used, share);
+    used += fill(pending, &normal, &mut take_n, max_rows - used);
+    used += fill(pending, &urgent, &mut take_u, max_rows - used);
+    fill(pending, &doomed, &mut take_d, max_rows - used);
+    urgent
+        .iter()
+        .zip(&take_u)
+        .chain(normal.iter().zip(&take_n))
+        .chain(doomed.iter().zip(&take_d))
+        .filter(|(_, &t)| t > 0)
+        .map(|(&i, &t)| Slice {
+            request: i,
+            rows: pending[i].done..pending[i].done + t,
+        })
+        .collect()
 }
 
 /// The forward passes of one round over `pending`, one per request kind present, in
@@ -70,35 +182,9 @@ pub fn plan_batches(pending: &[Pending], max_rows: usize) -> Vec<Pass> {
     }
     by_kind
         .into_iter()
-        .map(|(kind, mut idx)| {
-            // Stable: equal deadlines keep the order given.
-            idx.sort_by_key(|&i| pending[i].deadline);
-            let slices = if max_rows == 0 {
-                idx.first()
-                    .map(|&i| Slice {
-                        request: i,
-                        rows: pending[i].done..pending[i].rows,
-                    })
-                    .into_iter()
-                    .collect()
-            } else {
-                let mut room = max_rows;
-                let mut slices = Vec::new();
-                for i in idx {
-                    if room == 0 {
-                        break;
-                    }
-                    let p = &pending[i];
-                    let take = p.remaining().min(room);
-                    room -= take;
-                    slices.push(Slice {
-                        request: i,
-                        rows: p.done..p.done + take,
-                    });
-                }
-                slices
-            };
-            Pass { kind, slices }
+        .map(|(kind, idx)| Pass {
+            kind,
+            slices: plan_kind(pending, idx, max_rows),
         })
         .collect()
 }
@@ -124,6 +210,21 @@ mod tests {
             rows,
             done,
             deadline: t0 + Duration::from_millis(at_ms),
+            priority: Priority::Normal,
+        }
+    }
+
+    fn urgent(p: Pending) -> Pending {
+        Pending {
+            priority: Priority::Urgent,
+            ..p
+        }
+    }
+
+    fn doomed(p: Pending) -> Pending {
+        Pending {
+            priority: Priority::Doomed,
+            ..p
         }
     }
 
@@ -150,10 +251,10 @@ mod tests {
                     kind: CodeProbs,
                     slices: vec![s(4, 0..1), s(1, 0..1)],
                 },
-                // 40 rows of the earliest, 24 of the next; the latest waits.
+                // Half a pass each for the two earliest; the latest waits.
                 Pass {
                     kind: DecodeTwo,
-                    slices: vec![s(2, 0..40), s(3, 0..24)],
+                    slices: vec![s(2, 0..32), s(3, 0..32)],
                 },
             ]
         );
@@ -208,6 +309,89 @@ mod tests {
                     slices: vec![s(1, 0..2)],
                 },
             ]
+        );
+    }
+
+    #[test]
+    fn urgent_requests_go_first_but_take_at_most_half_while_others_wait() {
+        use RequestKind::*;
+        let t0 = Instant::now();
+        let pending = [
+            p(DecodeTwo, 100, 0, 10, t0),
+            // A heavy root expansion with a late deadline, and a light one.
+            urgent(p(DecodeTwo, 500, 0, 900, t0)),
+            urgent(p(DecodeTwo, 8, 0, 20, t0)),
+            p(DecodeTwo, 100, 0, 30, t0),
+        ];
+        let passes = plan_batches(&pending, 64);
+        // Urgent: 32 rows (the light one whole, 24 of the heavy one); then 32 of the earliest.
+        assert_eq!(passes[0].slices, vec![s(2, 0..8), s(1, 0..24), s(0, 0..32)]);
+        assert_eq!(passes[0].rows(), 64);
+    }
+
+    #[test]
+    fn room_one_class_leaves_goes_to_the_other() {
+        use RequestKind::*;
+        let t0 = Instant::now();
+        // Few other rows: urgent ones take the rest of the pass.
+        let pending = [
+            urgent(p(DecodeOne, 100, 0, 50, t0)),
+            p(DecodeOne, 10, 0, 5, t0),
+        ];
+        let passes = plan_batches(&pending, 64);
+        assert_eq!(passes[0].slices, vec![s(0, 0..54), s(1, 0..10)]);
+        // Few urgent rows: the others take the rest.
+        let pending = [
+            urgent(p(DecodeOne, 4, 0, 50, t0)),
+            p(DecodeOne, 100, 0, 5, t0),
+            p(DecodeOne, 100, 0, 6, t0),
+        ];
+        let passes = plan_batches(&pending, 64);
+        assert_eq!(passes[0].slices, vec![s(0, 0..4), s(1, 0..32), s(2, 0..28)]);
+        // Only urgent requests: the whole pass.
+        let pending = [urgent(p(DecodeOne, 100, 0, 50, t0))];
+        assert_eq!(plan_batches(&pending, 64)[0].slices, vec![s(0, 0..64)]);
+    }
+
+    #[test]
+    fn without_merging_an_urgent_request_goes_before_an_earlier_deadline() {
+        let t0 = Instant::now();
+        let pending = [
+            p(RequestKind::CodeProbs, 1, 0, 1, t0),
+            urgent(p(RequestKind::CodeProbs, 1, 0, 9, t0)),
+        ];
+        assert_eq!(plan_batches(&pending, 0)[0].slices, vec![s(1, 0..1)]);
+    }
+
+    #[test]
+    fn one_request_takes_at_most_half_a_pass_while_another_waits_then_what_is_left() {
+        let t0 = Instant::now();
+        let pending = [
+            p(RequestKind::DecodeTwo, 1000, 0, 1, t0),
+            p(RequestKind::DecodeTwo, 10, 0, 9, t0),
+        ];
+        let passes = plan_batches(&pending, 64);
+        assert_eq!(passes[0].slices, vec![s(0, 0..54), s(1, 0..10)]);
+        // Alone, it takes the whole pass.
+        assert_eq!(plan_batches(&pending[..1], 64)[0].slices, vec![s(0, 0..64)]);
+    }
+
+    #[test]
+    fn doomed_requests_get_only_the_rows_nobody_else_needs() {
+        use RequestKind::*;
+        let t0 = Instant::now();
+        let pending = [
+            doomed(p(DecodeTwo, 5000, 0, 1, t0)),
+            p(DecodeTwo, 40, 0, 90, t0),
+            urgent(p(DecodeTwo, 8, 0, 95, t0)),
+        ];
+        let passes = plan_batches(&pending, 64);
+        assert_eq!(passes[0].slices, vec![s(2, 0..8), s(1, 0..40), s(0, 0..16)]);
+        // Without merging, a doomed request goes alone only when nothing else waits.
+        assert_eq!(plan_batches(&pending, 0)[0].slices, vec![s(2, 0..8)]);
+        assert_eq!(
+            plan_batches(&pending[..1], 0)[0].slices,
+            vec![s(0, 0..5000)]
         );
     }
 

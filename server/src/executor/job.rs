@@ -5,9 +5,9 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::Instant;
 
-use lmap_planner::{Decision, ModelRequest, ModelResponse, Poll};
+use lmap_planner::{Decision, ModelRequest, ModelResponse, Poll, RequestKind};
 
-use super::batching::Pending;
+use super::batching::{Pending, Priority};
 use super::{ActJob, ActOutcome};
 use crate::error::ServeError;
 use crate::metrics as m;
@@ -68,12 +68,28 @@ impl Held {
     }
 
     /// Its pending request as batching sees it.
-    pub fn batching_view(&self, obs_dim: usize) -> Option<Pending> {
-        self.pending.as_ref().map(|r| Pending {
-            kind: r.kind(),
-            rows: r.rows(obs_dim),
+    /// `finish_at` estimates when the request's remaining rows would be evaluated if it had every
+    /// pass to itself from now.
+    pub fn batching_view(
+        &self,
+        obs_dim: usize,
+        finish_at: impl Fn(RequestKind, usize) -> Instant,
+    ) -> Option<Pending> {
+        let r = self.pending.as_ref()?;
+        let (kind, rows, deadline) = (r.kind(), r.rows(obs_dim), self.deadline());
+        let priority = if finish_at(kind, rows.saturating_sub(self.done_rows)) > deadline {
+            Priority::Doomed
+        } else if self.job.as_ref().is_some_and(|j| !j.search.has_answer()) {
+            Priority::Urgent
+        } else {
+            Priority::Normal
+        };
+        Some(Pending {
+            kind,
+            rows,
             done: self.done_rows,
-            deadline: self.deadline(),
+            deadline,
+            priority,
         })
     }
 
@@ -86,13 +102,20 @@ impl Held {
         }
     }
 
-    /// Puts the search back and answers with the decision.
-    pub fn finish(&mut self, decision: Decision, hard_cut: bool) -> Option<ActOutcome> {
+    /// Puts the search back and answers with the decision (`now`: the planner thread's time).
+    /// `interrupted`: the search still had a model request in flight (its decision is aborted,
+    /// so that the tree can be resumed); `hard_cut`: by the hard deadline.
+    pub fn finish(
+        &mut self,
+        decision: Decision,
+        interrupted: bool,
+        hard_cut: bool,
+        now: Instant,
+    ) -> Option<ActOutcome> {
         let mut job = self.job.take()?;
-        if hard_cut {
+        if interrupted {
             job.search.abort_decision();
         }
-        let now = Instant::now();
         let started = self.started.unwrap_or(now);
         let decisions = job.slot.put_back(job.search, Some(job.execute_next));
         let out = ActOutcome {

@@ -1,6 +1,7 @@
 //! The deadline safety margin: how much earlier than its hard deadline a search is told to
 //! stop, learned from how far recent budget-cut searches overshot the soft deadline they were
-//! given (p95 of the last [`WINDOW`], plus a floor).
+//! given (p99 of the last [`WINDOW`], plus a floor): the margin is there for the tail, and an
+//! overshoot past it is a late answer.
 
 use std::collections::VecDeque;
 use std::time::Duration;
@@ -54,12 +55,12 @@ impl MarginLearner {
     fn publish(&mut self) {
         let mut v: Vec<Duration> = self.recent.iter().copied().collect();
         v.sort();
-        let p95 = v
-            .get(((v.len() as f64) * 0.95) as usize)
+        let p99 = v
+            .get(((v.len() as f64) * 0.99) as usize)
             .or(v.last())
             .copied()
             .unwrap_or_default();
-        self.current = self.floor + p95;
+        self.current = self.floor + p99;
         metrics::gauge!(m::DEADLINE_MARGIN).set(self.current.as_secs_f64());
     }
 }
@@ -71,16 +72,16 @@ mod tests {
     const MS: Duration = Duration::from_millis(1);
 
     #[test]
-    fn the_margin_is_the_floor_plus_the_p95_of_the_recent_overshoots() {
+    fn the_margin_is_the_floor_plus_the_p99_of_the_recent_overshoots() {
         let mut l = MarginLearner::new(0.5);
         assert_eq!(l.current(), MS / 2 + MS);
         l.seed(3 * MS);
         assert_eq!(l.current(), MS / 2 + 6 * MS);
-        // 1..=100 ms after the seed: index 95 of the 101 sorted values is 95 ms.
+        // 1..=100 ms after the seed: index 99 of the 101 sorted values is 99 ms.
         for i in 1..=100 {
             l.record(i * MS);
         }
-        assert_eq!(l.current(), MS / 2 + 95 * MS);
+        assert_eq!(l.current(), MS / 2 + 99 * MS);
     }
 
     #[test]

@@ -6,7 +6,7 @@
 //!       ▲                                                   │ begin_decision, poll each search
 //!       │                                                   │ until it needs the model
 //!       │                                                   │ plan_batches: per request kind,
-//!       │                                                   │ earliest deadline first, ≤ max rows
+//!       │                                                   │ by priority and deadline, ≤ max rows
 //!       │                                                   │ one forward pass per group
 //!       └────────── oneshot reply (decision) ◄──────────────┘ split rows, poll again
 //! ```
@@ -14,19 +14,24 @@
 //! - `thread`: the thread's supervision (build, warm up, rebuild after a panic) and its loop.
 //! - [`batching`]: which pending requests go into which forward pass ([`plan_batches`], pure).
 //! - [`margin`]: the learned deadline safety margin.
+//! - `cost`: the learned cost per row of each kind of forward pass.
 //! - `job`: one Act on the thread and the guard that always puts its search back.
 //!
 //! A pass holds at most `max_batch_rows` rows: a larger request is served in slices over several
-//! loops, earliest deadline first, so that one search's big pre-construction level never holds
-//! back another search's root.
+//! loops. Searches that cannot answer yet go first (with at most half of a pass while others
+//! wait), then the rest earliest deadline first, and last the requests that the learned cost per
+//! row says cannot finish before their deadline, so that one search's big level or round never
+//! holds back another search's root, and work a deadline will discard delays nobody.
 //!
 //! The soft deadline given to the search is the hard deadline less a safety margin learned from
-//! how far recent budget-cut searches overshot their soft deadline (p95 of the last 128, plus
+//! how far recent searches ran past their soft deadline (p99 of the last 128, plus
 //! `min_margin_ms`; at most half of the call's budget), so that a search normally answers before
 //! its hard deadline. Only searches that iterated past the root count: the root expansion is
-//! never cut, so its time says nothing about the margin.
+//! never cut, so its time says nothing about the margin. Searches cut by the hard deadline
+//! count too, with how far they got: leaving them out would hide the overshoots that matter.
 
 pub mod batching;
+mod cost;
 mod job;
 pub mod margin;
 mod thread;
@@ -40,9 +45,9 @@ use tokio::sync::{oneshot, watch};
 use crate::config::ExecutorConfig;
 use crate::error::ServeError;
 use crate::sessions::SearchSlot;
-use lmap_planner::{Decision, EpisodeSearch, Evaluator, ModelSpec};
+use lmap_planner::{Clock, Decision, EpisodeSearch, Evaluator, ModelSpec, SystemClock};
 
-pub use batching::{plan_batches, Pass, Pending, Slice};
+pub use batching::{plan_batches, Pass, Pending, Priority, Slice};
 
 /// Builds the evaluator on the planner thread (called again after a panic in the model).
 pub type EvaluatorFactory = Box<dyn FnMut() -> Result<Box<dyn Evaluator>, String> + Send>;
@@ -120,11 +125,22 @@ pub struct Executor {
 impl Executor {
     /// Starts the planner thread.
     pub fn start(factory: EvaluatorFactory, spec: ModelSpec, cfg: ExecutorConfig) -> Executor {
+        Self::start_with_clock(factory, spec, cfg, Arc::new(SystemClock))
+    }
+
+    /// As [`Executor::start`], the thread reading deadlines and pass times from `clock` (tests
+    /// give a [`lmap_planner::ManualClock`] that their fake model advances).
+    pub fn start_with_clock(
+        factory: EvaluatorFactory,
+        spec: ModelSpec,
+        cfg: ExecutorConfig,
+        clock: Arc<dyn Clock>,
+    ) -> Executor {
         let (tx, rx) = mpsc::sync_channel(cfg.queue_capacity.max(1) as usize);
         let (state_tx, state) = watch::channel(ExecState::Starting);
         let thread = std::thread::Builder::new()
             .name("lmap-planner".into())
-            .spawn(move || thread::thread_main(factory, spec, cfg, rx, state_tx))
+            .spawn(move || thread::thread_main(factory, spec, cfg, rx, state_tx, clock))
             .ok();
         if thread.is_none() {
             tracing::error!("could not spawn the planner thread");

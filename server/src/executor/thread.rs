@@ -2,10 +2,12 @@
 //! after a panic) and the loop itself.
 //!
 //! Each loop: take new jobs (waiting at most `max_wait_us` for more while the fullest kind
-//! has fewer than `max_batch_rows` rows), start them, drop the jobs whose caller went away
-//! (the decision is aborted and the search goes back to its session) and cut those past their
-//! hard deadline (best decision so far, or DEADLINE_EXCEEDED when the root is not expanded
-//! yet), then run the forward passes that [`plan_batches`] plans for the pending requests and
+//! has fewer than `max_batch_rows` rows and an episode seen within the last second has no
+//! decision in flight, so a lone episode never waits for requests that cannot come), start
+//! them, drop the jobs whose caller went away (the decision is aborted and the search goes back
+//! to its session), cut those past their hard deadline (best decision so far, or
+//! DEADLINE_EXCEEDED when the root is not expanded yet) and answer early those whose pending
+//! rows cannot be evaluated before it (best decision so far), then run the forward passes that [`plan_batches`] plans for the pending requests and
 //! hand each search its rows; a search whose request was served in slices gets the whole
 //! response once its last slice is in.
 //!
@@ -14,15 +16,20 @@
 //! the loop itself panics, the thread rebuilds the evaluator and starts over; in-flight jobs
 //! are dropped, which puts their searches back and answers their callers INTERNAL.
 
+use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::mpsc::{self, RecvTimeoutError};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use tokio::sync::watch;
 
-use lmap_planner::{Decision, Evaluator, ModelRequest, ModelResponse, ModelSpec, RequestKind};
+use lmap_planner::{
+    Clock, Decision, Evaluator, ModelRequest, ModelResponse, ModelSpec, RequestKind,
+};
 
-use super::batching::{fullest_kind_rows, plan_batches, Pending};
+use super::batching::{fullest_kind_rows, plan_batches, Pending, Priority};
+use super::cost::RowCosts;
 use super::job::{panic_message, Held, Step};
 use super::margin::MarginLearner;
 use super::{ActJob, EvaluatorFactory, ExecState, Msg};
@@ -37,6 +44,7 @@ pub(super) fn thread_main(
     cfg: ExecutorConfig,
     rx: mpsc::Receiver<Msg>,
     state: watch::Sender<ExecState>,
+    clock: Arc<dyn Clock>,
 ) {
     let mut first = true;
     let mut margins = MarginLearner::new(cfg.min_margin_ms);
@@ -66,6 +74,9 @@ pub(super) fn thread_main(
             active: Vec::new(),
             margins: &mut margins,
             rebuild: false,
+            clock: clock.clone(),
+            recent: HashMap::new(),
+            costs: RowCosts::default(),
         };
         match catch_unwind(AssertUnwindSafe(|| lp.run(&rx, evaluator.as_mut()))) {
             Ok(true) => return,
@@ -179,7 +190,28 @@ struct Loop<'a> {
     margins: &'a mut MarginLearner,
     /// A forward pass panicked: rebuild the evaluator.
     rebuild: bool,
+    /// Deadlines and pass times are read here (tests drive a manual clock; the batch wait is
+    /// always real time).
+    clock: Arc<dyn Clock>,
+    /// The episodes (by session) that started a decision within [`RECENT`], and when.
+    recent: HashMap<usize, Instant>,
+    /// What a forward pass costs per row, from the passes run.
+    costs: RowCosts,
 }
+
+/// Why a decision ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Cut {
+    /// The search finished (iteration cap, soft deadline, node budget).
+    No,
+    /// Its pending request could not finish before the hard deadline: answered early.
+    Doomed,
+    /// The hard deadline came first.
+    Deadline,
+}
+
+/// How long an episode counts as one that may ask again soon.
+const RECENT: Duration = Duration::from_secs(1);
 
 impl Loop<'_> {
     /// Runs until shutdown (true) or until the evaluator must be rebuilt (false).
@@ -204,7 +236,11 @@ impl Loop<'_> {
                     Err(_) => break,
                 }
             }
-            if batching && !max_wait.is_zero() && !shutdown {
+            self.forget_quiet_episodes();
+            // Waiting pays only when another episode may ask soon: one seen lately that has no
+            // decision in flight. A lone episode's next request comes after this decision.
+            let others_expected = self.recent.len() > self.active.len();
+            if batching && !max_wait.is_zero() && !shutdown && others_expected {
                 let until = Instant::now() + max_wait;
                 while fullest_kind_rows(&self.pending().1) < self.cfg.max_batch_rows as usize {
                     let now = Instant::now();
@@ -247,20 +283,32 @@ impl Loop<'_> {
     /// The pending requests as batching sees them, with the index in `active` of each.
     fn pending(&self) -> (Vec<usize>, Vec<Pending>) {
         let o = self.spec.obs_dim;
+        let now = self.clock.now();
+        let finish_at = |kind, rows| now + self.costs.time(kind, rows);
         self.active
             .iter()
             .enumerate()
-            .filter_map(|(i, h)| h.batching_view(o).map(|p| (i, p)))
+            .filter_map(|(i, h)| h.batching_view(o, finish_at).map(|p| (i, p)))
             .unzip()
     }
 
+    /// Drops the episodes not seen within [`RECENT`].
+    fn forget_quiet_episodes(&mut self) {
+        let now = self.clock.now();
+        self.recent
+            .retain(|_, seen| now.saturating_duration_since(*seen) < RECENT);
+    }
+
     fn start(&mut self, job: ActJob) {
+        // The session's address identifies the episode while it lives.
+        let episode = Arc::as_ptr(&job.slot) as *const () as usize;
+        self.recent.insert(episode, self.clock.now());
         let mut h = Held::new(job);
         if h.cancelled() {
             metrics::counter!(m::CANCELLED, "stage" => "queued").increment(1);
             return; // Drop puts the search back.
         }
-        let now = Instant::now();
+        let now = self.clock.now();
         let arrived = h.job().map_or(now, |j| j.arrived);
         metrics::histogram!(m::QUEUE_SECONDS)
             .record(now.saturating_duration_since(arrived).as_secs_f64());
@@ -299,14 +347,17 @@ impl Loop<'_> {
                 h.pending = Some(r);
                 self.active.push(h);
             }
-            Step::Done(d) => self.done(h, d, false),
+            Step::Done(d) => self.done(h, d, Cut::No),
             Step::Failed(e) => h.fail(e),
         }
     }
 
-    /// Drops cancelled jobs and cuts those past their hard deadline.
+    /// Drops cancelled jobs, cuts those past their hard deadline, and answers now those with
+    /// an answer whose pending request cannot finish before the hard deadline even with every
+    /// pass to itself: the search would not improve, and its rows would delay everyone else.
     fn sweep(&mut self) {
-        let now = Instant::now();
+        let now = self.clock.now();
+        let o = self.spec.obs_dim;
         let mut i = 0;
         while i < self.active.len() {
             if self.active[i].cancelled() {
@@ -320,7 +371,7 @@ impl Loop<'_> {
                 match h.job().and_then(|j| j.search.best_so_far()) {
                     Some(mut d) => {
                         d.stats.budget_cut = true;
-                        self.done(h, d, true);
+                        self.done(h, d, Cut::Deadline);
                     }
                     None => {
                         metrics::counter!(m::DEADLINE_OVERRUNS, "outcome" => "no_decision")
@@ -339,18 +390,38 @@ impl Loop<'_> {
                 }
                 continue;
             }
+            let h = &self.active[i];
+            let doomed = h
+                .batching_view(o, |kind, rows| now + self.costs.time(kind, rows))
+                .is_some_and(|p| p.priority == Priority::Doomed);
+            if doomed {
+                if let Some(mut d) = h.job().and_then(|j| j.search.best_so_far()) {
+                    let h = self.active.swap_remove(i);
+                    d.stats.budget_cut = true;
+                    self.done(h, d, Cut::Doomed);
+                    continue;
+                }
+            }
             i += 1;
         }
     }
 
-    fn done(&mut self, mut h: Held, d: Decision, hard_cut: bool) {
-        let now = Instant::now();
+    fn done(&mut self, mut h: Held, d: Decision, cut: Cut) {
+        let hard_cut = cut == Cut::Deadline;
+        let now = self.clock.now();
         let (soft, hard) = (h.soft, h.deadline());
-        // Only searches that iterated past the (mandatory) root expansion tell how far a search
-        // runs past its soft deadline; a root-only search would feed its root time back into the
-        // margin and keep it high.
-        if d.stats.budget_cut && !hard_cut && d.stats.iterations >= 2 {
-            self.margins.record(now.saturating_duration_since(soft));
+        // Only searches that iterated past the (mandatory) root expansion tell how far a round
+        // in flight runs past the soft deadline (a root-only search would feed its root time back
+        // into the margin and keep it high). A cut search ran at least as far as it got, or, cut
+        // because its round could not finish, to the hard deadline: leaving the cut ones out
+        // would hide exactly the overshoots the margin is for.
+        let overshoot = match cut {
+            Cut::Doomed => Some(hard.saturating_duration_since(soft)),
+            Cut::No | Cut::Deadline if now > soft => Some(now.duration_since(soft)),
+            _ => None,
+        };
+        if let (Some(o), true) = (overshoot, d.stats.iterations >= 2) {
+            self.margins.record(o);
         }
         if hard_cut {
             metrics::counter!(m::DEADLINE_OVERRUNS, "outcome" => "cut").increment(1);
@@ -368,7 +439,7 @@ impl Loop<'_> {
         metrics::histogram!(m::TREE_NODES).record(s.nodes as f64);
         metrics::histogram!(m::REUSED_NODES).record(s.reused_nodes as f64);
         metrics::counter!(m::DECISIONS, "rerooted" => if s.rerooted { "true" } else { "false" }, "budget_cut" => if s.budget_cut { "true" } else { "false" }).increment(1);
-        if let Some(out) = h.finish(d, hard_cut) {
+        if let Some(out) = h.finish(d, cut != Cut::No, hard_cut, now) {
             metrics::histogram!(m::SEARCH_SECONDS).record(out.search.as_secs_f64());
         }
     }
@@ -455,7 +526,7 @@ impl Loop<'_> {
                     Step::Pending(r) => self.active[i].pending = Some(r),
                     Step::Done(d) => {
                         let h = self.active.swap_remove(i);
-                        self.done(h, d, false);
+                        self.done(h, d, Cut::No);
                     }
                     Step::Failed(e) => {
                         let mut h = self.active.swap_remove(i);
@@ -478,9 +549,10 @@ impl Loop<'_> {
         } else {
             ModelRequest::concat(parts).map_err(|e| ServeError::Internal(e.to_string()))?
         };
-        let t = Instant::now();
+        let t = self.clock.now();
         let r = catch_unwind(AssertUnwindSafe(|| ev.evaluate(&merged)));
-        let secs = t.elapsed().as_secs_f64();
+        let secs = self.clock.now().saturating_duration_since(t).as_secs_f64();
+        self.costs.record(kind, secs, total);
         let (model, kl) = (model_label(kind), kind_label(kind));
         metrics::histogram!(m::FORWARD_SECONDS, "model" => model, "kind" => kl).record(secs);
         metrics::histogram!(m::BATCH_ROWS, "model" => model, "kind" => kl).record(total as f64);
