@@ -6,6 +6,11 @@
 //! searches), the budget-cut rate and the deadline-overrun rate (latency > budget), and the
 //! batching/no-batching throughput ratio per concurrency.
 //!
+//! `--heavy N` adds N heavy episodes to every cell (`codes_per_state` 128, `outcome_samples` 64,
+//! a 10 s budget: legal requests that want far more work than the others); the table's rows are
+//! then the normal episodes', and a second table gives the heavy ones', so that one can see
+//! whether heavy requests starve the rest.
+//!
 //! Observations are drawn around the checkpoint's observation mean (no environment), so every
 //! decision starts a cold tree.
 
@@ -47,6 +52,20 @@ struct Args {
     /// Batch wait, microseconds, with batching on.
     #[arg(long, default_value_t = 200)]
     max_wait_us: u64,
+    /// Heavy episodes added to every cell (see the module docs).
+    #[arg(long, default_value_t = 0)]
+    heavy: usize,
+    /// The heavy episodes' budget, milliseconds.
+    #[arg(long, default_value_t = 10_000)]
+    heavy_budget_ms: u32,
+}
+
+/// What one episode's task asks for.
+#[derive(Debug, Clone)]
+struct Load {
+    budget_ms: u32,
+    iterations: u32,
+    overrides: Option<proto::PlannerSettings>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -78,38 +97,39 @@ fn metric(text: &str, name: &str) -> f64 {
         .sum()
 }
 
-async fn cell(
+/// One episode per entry of `loads`, all at once, Act back to back until `until`; one [`Cell`]
+/// per distinct entry of `group` (the index of each episode's group).
+#[allow(clippy::too_many_arguments)]
+async fn run_episodes(
     client: &PlannerClient<tonic::transport::Channel>,
-    n: usize,
-    args: &Args,
+    loads: &[(usize, Load)],
+    groups: usize,
+    seconds: f64,
     mean: &[f32],
     std: &[f32],
-    handle: &metrics_exporter_prometheus::PrometheusHandle,
     tag: &str,
-) -> anyhow::Result<Cell> {
+) -> anyhow::Result<Vec<Cell>> {
     let mut c = client.clone();
     let mut ids = Vec::new();
-    for i in 0..n {
-        let id = format!("{tag}-{n}-{i}");
+    for (i, (_, load)) in loads.iter().enumerate() {
+        let id = format!("{tag}-{}-{i}", loads.len());
         c.start_episode(proto::StartEpisodeRequest {
             episode_id: id.clone(),
             seed: Some(i as u64),
             default_budget_ms: None,
-            overrides: None,
+            overrides: load.overrides.clone(),
         })
         .await?;
         ids.push(id);
     }
-    let before = handle.render();
-    let out = Arc::new(Mutex::new(Cell::default()));
+    let out = Arc::new(Mutex::new(vec![Cell::default(); groups]));
     let t0 = Instant::now();
-    let until = t0 + Duration::from_secs_f64(args.seconds);
+    let until = t0 + Duration::from_secs_f64(seconds);
     let mut tasks = Vec::new();
-    for (i, id) in ids.iter().enumerate() {
+    for (i, (id, (group, load))) in ids.iter().zip(loads).enumerate() {
         let mut c = client.clone();
-        let (id, out) = (id.clone(), out.clone());
+        let (id, out, group, load) = (id.clone(), out.clone(), *group, load.clone());
         let (mean, std) = (mean.to_vec(), std.to_vec());
-        let (budget, iters) = (args.budget_ms, args.iterations);
         tasks.push(tokio::spawn(async move {
             let mut rng = ChaCha8Rng::seed_from_u64(1000 + i as u64);
             let mut local = Cell::default();
@@ -124,8 +144,8 @@ async fn cell(
                     .act(proto::ActRequest {
                         episode_id: id.clone(),
                         observation: obs,
-                        budget_ms: Some(budget),
-                        max_iterations: Some(iters),
+                        budget_ms: Some(load.budget_ms),
+                        max_iterations: Some(load.iterations),
                         execute_actions: Some(1),
                     })
                     .await;
@@ -138,12 +158,13 @@ async fn cell(
                         local.iterations += st.iterations as u64;
                         local.lat.push(dt);
                         local.cut += st.budget_cut as usize;
-                        local.over += (dt > budget as f64 / 1e3) as usize;
+                        local.over += (dt > load.budget_ms as f64 / 1e3) as usize;
                     }
                     Err(_) => local.errors += 1,
                 }
             }
-            let mut o = out.lock().await;
+            let mut all = out.lock().await;
+            let o = &mut all[group];
             o.decisions += local.decisions;
             o.iterations += local.iterations;
             o.lat.extend(local.lat);
@@ -156,19 +177,55 @@ async fn cell(
         t.await?;
     }
     let secs = t0.elapsed().as_secs_f64();
-    let after = handle.render();
-    let d = |name: &str| metric(&after, name) - metric(&before, name);
     for id in ids {
         let _ = c
             .end_episode(proto::EndEpisodeRequest { episode_id: id })
             .await;
     }
-    let mut o = out.lock().await.clone();
-    o.secs = secs;
+    let mut cells = out.lock().await.clone();
+    for c in &mut cells {
+        c.secs = secs;
+    }
+    Ok(cells)
+}
+
+/// `n` normal episodes (and the heavy ones): (normal, heavy) cells, with the merged passes'
+/// mean rows and searches in the normal one.
+async fn cell(
+    client: &PlannerClient<tonic::transport::Channel>,
+    n: usize,
+    args: &Args,
+    mean: &[f32],
+    std: &[f32],
+    handle: &metrics_exporter_prometheus::PrometheusHandle,
+    tag: &str,
+) -> anyhow::Result<(Cell, Cell)> {
+    let normal = Load {
+        budget_ms: args.budget_ms,
+        iterations: args.iterations,
+        overrides: None,
+    };
+    let heavy = Load {
+        budget_ms: args.heavy_budget_ms,
+        iterations: 100_000,
+        overrides: Some(proto::PlannerSettings {
+            codes_per_state: Some(128),
+            outcome_samples: Some(64),
+            ..Default::default()
+        }),
+    };
+    let loads: Vec<(usize, Load)> = std::iter::repeat_n((0, normal), n)
+        .chain(std::iter::repeat_n((1, heavy), args.heavy))
+        .collect();
+    let before = handle.render();
+    let cells = run_episodes(client, &loads, 2, args.seconds, mean, std, tag).await?;
+    let after = handle.render();
+    let d = |name: &str| metric(&after, name) - metric(&before, name);
+    let (mut o, h) = (cells[0].clone(), cells[1].clone());
     let passes = d(&format!("{}_count", m::BATCH_ROWS));
     o.rows_per_pass = d(&format!("{}_sum", m::BATCH_ROWS)) / passes.max(1.0);
     o.searches_per_pass = d(&format!("{}_sum", m::BATCH_REQUESTS)) / passes.max(1.0);
-    Ok(o)
+    Ok((o, h))
 }
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
@@ -176,6 +233,7 @@ async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let handle = m::install().context("metrics recorder")?;
     let mut results = Vec::new();
+    let mut heavy = Vec::new();
     for batching in [true, false] {
         let backend = Backend::from_checkpoint(&args.checkpoint)?;
         let norm = backend
@@ -189,7 +247,11 @@ async fn main() -> anyhow::Result<()> {
         };
         cfg.executor.max_batch_rows = if batching { args.max_batch_rows } else { 0 };
         cfg.executor.max_wait_us = if batching { args.max_wait_us } else { 0 };
-        cfg.limits.max_budget_ms = cfg.limits.max_budget_ms.max(args.budget_ms);
+        cfg.limits.max_budget_ms = cfg
+            .limits
+            .max_budget_ms
+            .max(args.budget_ms)
+            .max(args.heavy_budget_ms);
         let running = server::spawn(cfg, backend).await?;
         running.ready().await;
         let ch = tonic::transport::Channel::from_shared(format!("http://{}", running.addr))?
@@ -198,12 +260,13 @@ async fn main() -> anyhow::Result<()> {
         let client = PlannerClient::new(ch);
         let tag = if batching { "on" } else { "off" };
         for &n in &args.episodes {
-            let c = cell(&client, n, &args, &norm.mean, &norm.std, &handle, tag).await?;
+            let (c, h) = cell(&client, n, &args, &norm.mean, &norm.std, &handle, tag).await?;
             eprintln!(
                 "batching {tag:>3} episodes {n:>3}: {:.1} decisions/s",
                 c.decisions as f64 / c.secs
             );
             results.push((batching, n, c));
+            heavy.push((batching, n, h));
         }
         running.stop().await?;
     }
@@ -211,6 +274,12 @@ async fn main() -> anyhow::Result<()> {
         "budget {} ms, iteration cap {}, {} s per cell, max_batch_rows {} (on) / 0 (off), max_wait {} us",
         args.budget_ms, args.iterations, args.seconds, args.max_batch_rows, args.max_wait_us
     );
+    if args.heavy > 0 {
+        println!(
+            "each cell also runs {} heavy episodes (codes_per_state 128, outcome_samples 64, budget {} ms); the first table is the normal episodes'",
+            args.heavy, args.heavy_budget_ms
+        );
+    }
     println!("| batching | episodes | decisions/s | iterations/s | p50 ms | p99 ms | rows/pass | searches/pass | budget-cut | overrun | errors |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for (b, n, c) in &results {
@@ -229,6 +298,24 @@ async fn main() -> anyhow::Result<()> {
             100.0 * c.over as f64 / dn,
             c.errors
         );
+    }
+    if args.heavy > 0 {
+        println!("heavy episodes:");
+        println!("| batching | beside normal episodes | decisions | mean iterations | p50 s | max s | overrun | errors |");
+        println!("|---|---|---|---|---|---|---|---|");
+        for (b, n, h) in &heavy {
+            println!(
+                "| {} | {} | {} | {:.0} | {:.2} | {:.2} | {} | {} |",
+                if *b { "on" } else { "off" },
+                n,
+                h.decisions,
+                h.iterations as f64 / h.decisions.max(1) as f64,
+                pct(&h.lat, 0.5),
+                pct(&h.lat, 1.0),
+                h.over,
+                h.errors
+            );
+        }
     }
     for &n in &args.episodes {
         let get = |b: bool| {
