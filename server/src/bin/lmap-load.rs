@@ -79,6 +79,11 @@ struct Cell {
     errors: usize,
     rows_per_pass: f64,
     searches_per_pass: f64,
+    /// Decisions the server itself counted past their deadline (cut, late or none): the rest
+    /// of the client-side overruns is transport and the client's own scheduling.
+    server_over: f64,
+    /// Error codes seen, with counts.
+    codes: std::collections::BTreeMap<String, usize>,
 }
 
 fn pct(v: &[f64], p: f64) -> f64 {
@@ -160,7 +165,10 @@ async fn run_episodes(
                         local.cut += st.budget_cut as usize;
                         local.over += (dt > load.budget_ms as f64 / 1e3) as usize;
                     }
-                    Err(_) => local.errors += 1,
+                    Err(e) => {
+                        local.errors += 1;
+                        *local.codes.entry(format!("{:?}", e.code())).or_default() += 1;
+                    }
                 }
             }
             let mut all = out.lock().await;
@@ -171,6 +179,9 @@ async fn run_episodes(
             o.cut += local.cut;
             o.over += local.over;
             o.errors += local.errors;
+            for (k, v) in local.codes {
+                *o.codes.entry(k).or_default() += v;
+            }
         }));
     }
     for t in tasks {
@@ -225,6 +236,7 @@ async fn cell(
     let passes = d(&format!("{}_count", m::BATCH_ROWS));
     o.rows_per_pass = d(&format!("{}_sum", m::BATCH_ROWS)) / passes.max(1.0);
     o.searches_per_pass = d(&format!("{}_sum", m::BATCH_REQUESTS)) / passes.max(1.0);
+    o.server_over = d(m::DEADLINE_OVERRUNS);
     Ok((o, h))
 }
 
@@ -280,12 +292,12 @@ async fn main() -> anyhow::Result<()> {
             args.heavy, args.heavy_budget_ms
         );
     }
-    println!("| batching | episodes | decisions/s | iterations/s | p50 ms | p99 ms | rows/pass | searches/pass | budget-cut | overrun | errors |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| batching | episodes | decisions/s | iterations/s | p50 ms | p99 ms | rows/pass | searches/pass | budget-cut | overrun | server overrun | errors |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (b, n, c) in &results {
         let dn = c.decisions.max(1) as f64;
         println!(
-            "| {} | {} | {:.1} | {:.0} | {:.2} | {:.2} | {:.1} | {:.2} | {:.1}% | {:.2}% | {} |",
+            "| {} | {} | {:.1} | {:.0} | {:.2} | {:.2} | {:.1} | {:.2} | {:.1}% | {:.2}% | {:.2}% | {}{} |",
             if *b { "on" } else { "off" },
             n,
             c.decisions as f64 / c.secs,
@@ -296,7 +308,13 @@ async fn main() -> anyhow::Result<()> {
             c.searches_per_pass,
             100.0 * c.cut as f64 / dn,
             100.0 * c.over as f64 / dn,
-            c.errors
+            100.0 * c.server_over / (dn + c.errors as f64),
+            c.errors,
+            if c.codes.is_empty() {
+                String::new()
+            } else {
+                format!(" {:?}", c.codes)
+            }
         );
     }
     if args.heavy > 0 {
