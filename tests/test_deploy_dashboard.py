@@ -57,13 +57,7 @@ QUERY_TIMEOUT_S = 90.0  # for all targets together to have data (a slow 2-core m
 SERVE_TIMEOUT_S = 180.0  # the hopper model loads and warms up in a debug build
 
 # Panel title -> refId -> why that target has no series in this run (and must not have one).
-NO_DATA: dict[str, dict[str, str]] = {
-    "Executor health": {
-        "C": "lmap_model_errors_total{model,kind} is created by the first failed forward pass (server/src/"
-             "metrics.rs does not pre-register it at 0, unlike restarts and panics); no client request makes "
-             "the shipped model's forward pass fail",
-    },
-}
+NO_DATA: dict[str, dict[str, str]] = {}
 
 
 # ------------------------------------------------------------------------------------------ the dashboard

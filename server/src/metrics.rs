@@ -186,6 +186,15 @@ fn describe() {
     for stage in ["queued", "search"] {
         metrics::counter!(CANCELLED, "stage" => stage).absolute(0);
     }
+    // So that `increase()` sees the first failed forward pass too (the executor's labels).
+    for (model, kind) in [
+        ("prior", "code_probs"),
+        ("prior", "outcome_probs"),
+        ("vqvae", "decode_one"),
+        ("vqvae", "decode_two"),
+    ] {
+        metrics::counter!(MODEL_ERRORS, "model" => model, "kind" => kind).absolute(0);
+    }
 }
 
 /// Serves `GET /metrics` (Prometheus text; any other path or method is 404) over HTTP/1.1 on
