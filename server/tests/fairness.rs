@@ -5,10 +5,11 @@
 //! Sixteen normal episodes (the server's default planner, 100 ms budget, 100 iterations) and
 //! three heavy ones (every code at every state, 64 outcomes, a long budget) call Act back to
 //! back, overloading the thread several times over. Every normal decision must be answered (none
-//! DEADLINE_EXCEEDED), fewer than 2 % of them past their deadline once the start has settled, and
-//! with a search past the root at least 90 % of the time; the heavy episodes are answered too.
-//! (Before the scheduling by priority, the cut decisions' overshoot counted in the margin, the
-//! bounded share of a pass and the early answer of doomed requests, about 20 % were late.)
+//! DEADLINE_EXCEEDED), fewer than 1 % of them past their deadline once the start has settled, and
+//! with a search past the root at least 60 % of the time (a decision whose round cannot be
+//! served in time answers early with what it has, 70–75 % here); the heavy episodes are answered
+//! too. (Before the scheduling by priority, the cut decisions' overshoot counted in the margin,
+//! the bounded share of a pass and the early answers, about 20 % were late; now 0–0.2 %.)
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -213,15 +214,15 @@ fn heavy_requests_do_not_starve_the_other_episodes() {
     // that the heavy episodes' work does not push the others past their deadlines. The start
     // (sixteen decisions with one deadline, the margin not learned yet) varies most.
     assert!(
-        late * 10 < decisions,
+        late * 50 < decisions,
         "{late} of {decisions} normal decisions late"
     );
     assert!(
-        settled_late * 50 < settled,
+        settled_late * 100 < settled,
         "{settled_late} of {settled} settled normal decisions late"
     );
     assert!(
-        deep * 10 > decisions * 9,
+        deep * 10 > decisions * 6,
         "only {deep} of {decisions} searched past the root"
     );
     let heavy_answers = sum(|t| t.decisions, 16..19);

@@ -3,11 +3,11 @@
 //! the planner thread's passes checked against it) without a model, a thread or a clock.
 //!
 //! Per request kind, one pass of at most `max_rows` rows, filled by [`Priority`]: urgent requests
-//! first (their search has no answer yet), earliest hard deadline first, but at most half of the
-//! pass while normal requests wait, so that a heavy root expansion cannot stall everyone else's
-//! search; then the normal requests, earliest deadline first, each with at most half of the pass
-//! while another waits (then the rest by deadline); room either class leaves goes to the other; doomed requests (they cannot finish before their deadline even alone) get only what is
-//! left, so that work the deadline will throw away never delays work it will not. Each request
+//! first (their search has no answer yet), earliest hard deadline first; then the normal requests,
+//! earliest deadline first; each request with at most half of the pass while another waits, so
+//! that a heavy root, level or round cannot hold every pass (what that leaves goes by class and
+//! deadline); doomed requests (they cannot finish before their deadline even alone) get only
+//! what is left, so that work the deadline will throw away never delays work it will not. Each request
 //! contributes the rows it still needs as one contiguous slice; a request that does not fit
 //! whole waits for the next pass for the rest. `max_rows == 0` turns merging off: the first
 //! request of each kind in that order alone, whole.
@@ -136,27 +136,20 @@ fn plan_kind(pending: &[Pending], mut idx: Vec<usize>, max_rows: usize) -> Vec<S
         class(Priority::Normal),
         class(Priority::Doomed),
     );
-    let demand: usize = normal.iter().map(|&i| pending[i].remaining()).sum();
-    let urgent_room = if normal.is_empty() {
-        max_rows
-    } else {
-        (max_rows / 2).max(max_rows.saturating_sub(demand))
-    };
-    let mut take_u = vec![0; urgent.len()];
-    let mut take_n = vec![0; normal.len()];
-    let mut take_d = vec![0; doomed.len()];
-    let mut used = fill(pending, &urgent, &mut take_u, urgent_room);
-    // One decision's rows per pass are bounded while others wait, so that a big level or
-    // round near its deadline cannot hold every pass (the rest of the pass still goes by
-    // deadline).
-    let share = if normal.len() > 1 {
+    // One decision's rows per pass are bounded while others wait, so that a heavy root, level
+    // or round cannot hold every pass; what the bound leaves goes by class and deadline.
+    let share = if idx.len() > 1 {
         max_rows / 2
     } else {
         max_rows
     };
+    let mut take_u = vec![0; urgent.len()];
+    let mut take_n = vec![0; normal.len()];
+    let mut take_d = vec![0; doomed.len()];
+    let mut used = fill_capped(pending, &urgent, &mut take_u, max_rows, share);
     used += fill_capped(pending, &normal, &mut take_n, max_rows - used, share);
-    used += fill(pending, &normal, &mut take_n, max_rows - used);
     used += fill(pending, &urgent, &mut take_u, max_rows - used);
+    used += fill(pending, &normal, &mut take_n, max_rows - used);
     fill(pending, &doomed, &mut take_d, max_rows - used);
     urgent
         .iter()
@@ -313,7 +306,7 @@ mod tests {
     }
 
     #[test]
-    fn urgent_requests_go_first_but_take_at_most_half_while_others_wait() {
+    fn urgent_requests_go_first_each_with_at_most_half_a_pass_while_others_wait() {
         use RequestKind::*;
         let t0 = Instant::now();
         let pending = [
@@ -324,9 +317,19 @@ mod tests {
             p(DecodeTwo, 100, 0, 30, t0),
         ];
         let passes = plan_batches(&pending, 64);
-        // Urgent: 32 rows (the light one whole, 24 of the heavy one); then 32 of the earliest.
-        assert_eq!(passes[0].slices, vec![s(2, 0..8), s(1, 0..24), s(0, 0..32)]);
+        // The light root whole, half a pass of the heavy one, the rest to the earliest other.
+        assert_eq!(passes[0].slices, vec![s(2, 0..8), s(1, 0..32), s(0, 0..24)]);
         assert_eq!(passes[0].rows(), 64);
+        // Many light roots take the whole pass.
+        let roots: Vec<Pending> = (0..8)
+            .map(|i| urgent(p(DecodeTwo, 16, 0, 50 + i, t0)))
+            .chain([p(DecodeTwo, 100, 0, 1, t0)])
+            .collect();
+        assert_eq!(plan_batches(&roots, 64)[0].slices.len(), 4);
+        assert!(plan_batches(&roots, 64)[0]
+            .slices
+            .iter()
+            .all(|x| x.request < 8));
     }
 
     #[test]

@@ -28,7 +28,7 @@ use lmap_planner::{
     Clock, Decision, Evaluator, ModelRequest, ModelResponse, ModelSpec, RequestKind,
 };
 
-use super::batching::{fullest_kind_rows, plan_batches, Pending, Priority};
+use super::batching::{fullest_kind_rows, plan_batches, Pending};
 use super::cost::RowCosts;
 use super::job::{panic_message, Held, Step};
 use super::margin::MarginLearner;
@@ -77,6 +77,7 @@ pub(super) fn thread_main(
             clock: clock.clone(),
             recent: HashMap::new(),
             costs: RowCosts::default(),
+            loop_secs: None,
         };
         match catch_unwind(AssertUnwindSafe(|| lp.run(&rx, evaluator.as_mut()))) {
             Ok(true) => return,
@@ -197,7 +198,12 @@ struct Loop<'a> {
     recent: HashMap<usize, Instant>,
     /// What a forward pass costs per row, from the passes run.
     costs: RowCosts,
+    /// Running mean of one loop's passes, seconds (None before the first).
+    loop_secs: Option<f64>,
 }
+
+/// Weight of the newest loop in [`Loop::loop_secs`].
+const LOOP_ALPHA: f64 = 0.1;
 
 /// Why a decision ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -264,7 +270,13 @@ impl Loop<'_> {
             metrics::gauge!(m::ACTIVE_SEARCHES).set(self.active.len() as f64);
             self.sweep();
             if !self.active.is_empty() {
+                let t = self.clock.now();
                 self.run_batches(ev);
+                let secs = self.clock.now().saturating_duration_since(t).as_secs_f64();
+                self.loop_secs = Some(match self.loop_secs {
+                    None => secs,
+                    Some(m) => m + LOOP_ALPHA * (secs - m),
+                });
             }
             if self.rebuild {
                 return false;
@@ -352,12 +364,10 @@ impl Loop<'_> {
         }
     }
 
-    /// Drops cancelled jobs, cuts those past their hard deadline, and answers now those with
-    /// an answer whose pending request cannot finish before the hard deadline even with every
-    /// pass to itself: the search would not improve, and its rows would delay everyone else.
+    /// Drops cancelled jobs, cuts those past their hard deadline, and answers now those that
+    /// cannot be served before it ([`Loop::answer_the_unreachable`]).
     fn sweep(&mut self) {
         let now = self.clock.now();
-        let o = self.spec.obs_dim;
         let mut i = 0;
         while i < self.active.len() {
             if self.active[i].cancelled() {
@@ -390,19 +400,56 @@ impl Loop<'_> {
                 }
                 continue;
             }
-            let h = &self.active[i];
-            let doomed = h
-                .batching_view(o, |kind, rows| now + self.costs.time(kind, rows))
-                .is_some_and(|p| p.priority == Priority::Doomed);
-            if doomed {
-                if let Some(mut d) = h.job().and_then(|j| j.search.best_so_far()) {
-                    let h = self.active.swap_remove(i);
-                    d.stats.budget_cut = true;
-                    self.done(h, d, Cut::Doomed);
-                    continue;
-                }
-            }
             i += 1;
+        }
+        self.answer_the_unreachable(now);
+    }
+
+    /// Answers now, with their best decision so far, the searches whose pending request cannot
+    /// be served before their hard deadline: the rows that go before it in the passes (by
+    /// priority and deadline, the same kind) and its own take that many loops of the recent
+    /// loop time. The decision would be the same at the deadline; now, it is on time and its
+    /// rows go to searches that can still use them. Nothing is judged before a loop is timed.
+    fn answer_the_unreachable(&mut self, now: Instant) {
+        let Some(loop_secs) = self.loop_secs else {
+            return;
+        };
+        let (ids, wants) = self.pending();
+        let max_rows = self.cfg.max_batch_rows as usize;
+        let mut order: Vec<usize> = (0..wants.len()).collect();
+        order.sort_by_key(|&k| (wants[k].kind, wants[k].priority, wants[k].deadline));
+        let mut early = Vec::new();
+        let (mut kind, mut rows_ahead, mut ahead) = (None, 0usize, 0usize);
+        for &k in &order {
+            let p = &wants[k];
+            if kind != Some(p.kind) {
+                (kind, rows_ahead, ahead) = (Some(p.kind), 0, 0);
+            }
+            // Without merging, one request per loop; with it, `max_rows` rows per loop.
+            let loops = if max_rows == 0 {
+                ahead + 1
+            } else {
+                (rows_ahead + p.remaining()).div_ceil(max_rows)
+            };
+            let finish = now + Duration::from_secs_f64((loops as f64 * loop_secs).min(1e6));
+            let can_answer = self.active[ids[k]]
+                .job()
+                .is_some_and(|j| j.search.has_answer());
+            if finish > p.deadline && can_answer {
+                early.push(ids[k]); // its rows leave the queue
+            } else {
+                rows_ahead += p.remaining();
+                ahead += 1;
+            }
+        }
+        early.sort_unstable_by(|a, b| b.cmp(a));
+        for i in early {
+            let Some(mut d) = self.active[i].job().and_then(|j| j.search.best_so_far()) else {
+                continue;
+            };
+            let h = self.active.swap_remove(i);
+            d.stats.budget_cut = true;
+            self.done(h, d, Cut::Doomed);
         }
     }
 
@@ -420,6 +467,10 @@ impl Loop<'_> {
             Cut::No | Cut::Deadline if now > soft => Some(now.duration_since(soft)),
             _ => None,
         };
+        if std::env::var_os("XDEBUG").is_some() && now > soft + Duration::from_millis(20) {
+            let st = &d.stats;
+            eprintln!("OVER cut {:?} over_soft {:?} soft_budget {:?} it {} pc {} depth {} calls {:?} model {:?} tree {:?} started {:?}", cut, now - soft, h.deadline().checked_duration_since(soft), st.iterations, st.prebuild_cut, st.depth_built, st.model_calls, st.model_time, st.tree_time, h.started.map(|s| now - s));
+        }
         if let (Some(o), true) = (overshoot, d.stats.iterations >= 2) {
             self.margins.record(o);
         }
