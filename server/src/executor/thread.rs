@@ -467,10 +467,6 @@ impl Loop<'_> {
             Cut::No | Cut::Deadline if now > soft => Some(now.duration_since(soft)),
             _ => None,
         };
-        if std::env::var_os("XDEBUG").is_some() && now > soft + Duration::from_millis(20) {
-            let st = &d.stats;
-            eprintln!("OVER cut {:?} over_soft {:?} soft_budget {:?} it {} pc {} depth {} calls {:?} model {:?} tree {:?} started {:?}", cut, now - soft, h.deadline().checked_duration_since(soft), st.iterations, st.prebuild_cut, st.depth_built, st.model_calls, st.model_time, st.tree_time, h.started.map(|s| now - s));
-        }
         if let (Some(o), true) = (overshoot, d.stats.iterations >= 2) {
             self.margins.record(o);
         }
