@@ -77,22 +77,9 @@ impl Pass {
     }
 }
 
-/// Gives each request of `order` (all of one class) what it still needs, in order, until `room`
-/// rows are given; `take` holds what each was given so far. Returns the rows given.
-fn fill(pending: &[Pending], order: &[usize], take: &mut [usize], mut room: usize) -> usize {
-    let start = room;
-    for (&i, t) in order.iter().zip(take.iter_mut()) {
-        if room == 0 {
-            break;
-        }
-        let more = (pending[i].remaining() - *t).min(room);
-        *t += more;
-        room -= more;
-    }
-    start - room
-}
-
-/// As [`fill`], each request given at most `cap` rows.
+/// Gives each request of `order` (all of one class) what it still needs, each at most `cap` rows
+/// in all, in order, until `room` rows are given; `take` holds what each was given so far.
+/// Returns the rows given.
 fn fill_capped(
     pending: &[Pending],
     order: &[usize],
@@ -102,6 +89,9 @@ fn fill_capped(
 ) -> usize {
     let start = room;
     for (&i, t) in order.iter().zip(take.iter_mut()) {
+        if room == 0 {
+            break;
+        }
         let more = (pending[i].remaining() - *t)
             .min(cap.saturating_sub(*t))
             .min(room);
@@ -109,6 +99,11 @@ fn fill_capped(
         room -= more;
     }
     start - room
+}
+
+/// [`fill_capped`] without a cap.
+fn fill(pending: &[Pending], order: &[usize], take: &mut [usize], room: usize) -> usize {
+    fill_capped(pending, order, take, room, usize::MAX)
 }
 
 /// The rows of one kind's pass, by priority, each class in deadline order.
