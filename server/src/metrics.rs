@@ -16,6 +16,7 @@
 //! | `lmap_tree_nodes_total` | gauge | | nodes of all episodes' trees |
 //! | `lmap_budget_slack_seconds` | histogram | | hard deadline minus answer time (negative: late) |
 //! | `lmap_deadline_overruns_total` | counter | `outcome` (`cut`: best-so-far at the hard deadline, `late`: answered after it, `no_decision`: DEADLINE_EXCEEDED) | deadline overruns |
+//! | `lmap_search_fallbacks_total` | counter | | decisions whose tree could not answer before the deadline, answered from the prior's most likely code without search (`SearchStats.prior_fallback`) |
 //! | `lmap_deadline_margin_seconds` | gauge | | current learned safety margin |
 //! | `lmap_model_forward_seconds` | histogram | `model` (`prior`, `vqvae`), `kind` | one merged forward pass |
 //! | `lmap_model_batch_rows` | histogram | `model`, `kind` | rows of a merged forward pass |
@@ -65,6 +66,7 @@ pub const REUSED_NODES: &str = "lmap_tree_reused_nodes";
 pub const TREE_NODES_TOTAL: &str = "lmap_tree_nodes_total";
 pub const BUDGET_SLACK: &str = "lmap_budget_slack_seconds";
 pub const DEADLINE_OVERRUNS: &str = "lmap_deadline_overruns_total";
+pub const FALLBACKS: &str = "lmap_search_fallbacks_total";
 pub const DEADLINE_MARGIN: &str = "lmap_deadline_margin_seconds";
 pub const FORWARD_SECONDS: &str = "lmap_model_forward_seconds";
 pub const BATCH_ROWS: &str = "lmap_model_batch_rows";
@@ -168,6 +170,10 @@ fn describe() {
         "Hard deadline minus answer time"
     );
     describe_counter!(DEADLINE_OVERRUNS, "Deadline overruns");
+    describe_counter!(
+        FALLBACKS,
+        "Decisions answered from the prior without search: the tree could not answer in time"
+    );
     describe_gauge!(SESSIONS_ACTIVE, "Open episodes");
     describe_counter!(SESSIONS_CLOSED, "Episodes closed by reason");
     describe_gauge!(TREE_NODES_TOTAL, "Nodes of all trees");
@@ -177,6 +183,7 @@ fn describe() {
     metrics::gauge!(TREE_NODES_TOTAL).set(0.0);
     metrics::gauge!(CONNECTIONS_OPEN).set(0.0);
     metrics::counter!(EXECUTOR_RESTARTS).absolute(0);
+    metrics::counter!(FALLBACKS).absolute(0);
     for place in ["search", "model"] {
         metrics::counter!(PANICS, "where" => place).absolute(0);
     }

@@ -72,6 +72,8 @@ struct Tally {
     cut: usize,
     /// Decisions that searched past the root expansion.
     deep: usize,
+    /// Decisions answered from the prior, the tree being too late.
+    fallbacks: usize,
 }
 
 /// One episode calling Act back to back until the clock reaches `until`.
@@ -130,6 +132,7 @@ fn episode(
                 if out.decision.stats.iterations > 1 {
                     tally.deep += 1;
                 }
+                tally.fallbacks += usize::from(out.decision.stats.prior_fallback);
             }
             Err(_) => tally.errors += 1,
         }
@@ -150,9 +153,8 @@ fn config_cap(seed: u64) -> u32 {
     }
 }
 
-#[test]
-fn heavy_requests_do_not_starve_the_other_episodes() {
-    let clock = ManualClock::new();
+/// The planner thread on the timed fake model, with the server's executor defaults.
+fn timed_executor(clock: &ManualClock) -> Arc<Executor> {
     let cfg = ExecutorConfig {
         // No real-time batch wait: the clock is virtual.
         max_wait_us: 0,
@@ -161,7 +163,7 @@ fn heavy_requests_do_not_starve_the_other_episodes() {
         ..ExecutorConfig::default()
     };
     let factory_clock = clock.clone();
-    let ex = Arc::new(Executor::start_with_clock(
+    Arc::new(Executor::start_with_clock(
         Box::new(move || {
             Ok(Box::new(Timed {
                 inner: WorldEvaluator::new(RandomWorld::new(SPEC, 11)),
@@ -171,7 +173,13 @@ fn heavy_requests_do_not_starve_the_other_episodes() {
         SPEC,
         cfg,
         Arc::new(clock.clone()),
-    ));
+    ))
+}
+
+#[test]
+fn heavy_requests_do_not_starve_the_other_episodes() {
+    let clock = ManualClock::new();
+    let ex = timed_executor(&clock);
     let normal = ServerConfig::default_planner();
     let heavy = PlannerConfig {
         root_candidates: 32,
@@ -227,4 +235,48 @@ fn heavy_requests_do_not_starve_the_other_episodes() {
     );
     let heavy_answers = sum(|t| t.decisions, 16..19);
     assert!(heavy_answers >= 3, "{heavy_answers} heavy decisions");
+}
+
+/// Far more episodes than the thread can expand roots for within their budget: each decision
+/// is still answered, on time, either by its tree or, when the root would come too late, from
+/// the prior (two one-row calls); none is DEADLINE_EXCEEDED, fewer than 1 % late. (Without the
+/// fallback, 20 of 4,237 decisions failed and 97 % of the settled ones were late; with it, about
+/// 55 % of 7,400 fall back.)
+#[test]
+fn an_overloaded_thread_answers_every_decision_falling_back_to_the_prior() {
+    let clock = ManualClock::new();
+    let ex = timed_executor(&clock);
+    let until = clock.now() + Duration::from_secs(2);
+    let threads: Vec<_> = (0..64u64)
+        .map(|seed| {
+            let (ex, clock) = (ex.clone(), clock.clone());
+            let config = ServerConfig::default_planner();
+            let budget = Duration::from_millis(30);
+            std::thread::spawn(move || episode(ex, clock, config, seed, budget, until))
+        })
+        .collect();
+    let tallies: Vec<Tally> = threads.into_iter().map(|t| t.join().unwrap()).collect();
+    ex.shutdown();
+    let sum = |f: fn(&Tally) -> usize| -> usize { tallies.iter().map(f).sum() };
+    let (decisions, errors, fallbacks, deep) = (
+        sum(|t| t.decisions),
+        sum(|t| t.errors),
+        sum(|t| t.fallbacks),
+        sum(|t| t.deep),
+    );
+    let (settled, settled_late) = (sum(|t| t.settled), sum(|t| t.settled_late));
+    eprintln!(
+        "{decisions} decisions, {errors} errors, {fallbacks} fallbacks, {deep} past the root, \
+         {settled_late} of {settled} settled late"
+    );
+    assert_eq!(errors, 0, "decisions answered DEADLINE_EXCEEDED");
+    assert!(
+        decisions >= 64 * 20,
+        "{decisions} decisions in 2 virtual seconds"
+    );
+    assert!(fallbacks > 0, "the thread was not overloaded");
+    assert!(
+        settled_late * 100 < settled,
+        "{settled_late} of {settled} settled decisions late"
+    );
 }

@@ -165,7 +165,7 @@ class ActResponse(_message.Message):
     def __init__(self, action: _Optional[_Iterable[float]] = ..., macro_actions: _Optional[_Iterable[float]] = ..., code: _Optional[int] = ..., expected_return: _Optional[float] = ..., stats: _Optional[_Union[SearchStats, _Mapping]] = ..., queue_seconds: _Optional[float] = ..., search_seconds: _Optional[float] = ..., decision: _Optional[int] = ...) -> None: ...
 
 class SearchStats(_message.Message):
-    __slots__ = ("iterations", "nodes", "model_calls", "max_batch", "mean_batch", "model_seconds", "tree_seconds", "budget_cut", "depth", "rerooted", "reused_nodes", "deadline_seconds", "node_budget_hit")
+    __slots__ = ("iterations", "nodes", "model_calls", "max_batch", "mean_batch", "model_seconds", "tree_seconds", "budget_cut", "depth", "rerooted", "reused_nodes", "deadline_seconds", "node_budget_hit", "prior_fallback")
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     NODES_FIELD_NUMBER: _ClassVar[int]
     MODEL_CALLS_FIELD_NUMBER: _ClassVar[int]
@@ -179,6 +179,7 @@ class SearchStats(_message.Message):
     REUSED_NODES_FIELD_NUMBER: _ClassVar[int]
     DEADLINE_SECONDS_FIELD_NUMBER: _ClassVar[int]
     NODE_BUDGET_HIT_FIELD_NUMBER: _ClassVar[int]
+    PRIOR_FALLBACK_FIELD_NUMBER: _ClassVar[int]
     iterations: int
     nodes: int
     model_calls: int
@@ -192,7 +193,8 @@ class SearchStats(_message.Message):
     reused_nodes: int
     deadline_seconds: float
     node_budget_hit: bool
-    def __init__(self, iterations: _Optional[int] = ..., nodes: _Optional[int] = ..., model_calls: _Optional[int] = ..., max_batch: _Optional[int] = ..., mean_batch: _Optional[float] = ..., model_seconds: _Optional[float] = ..., tree_seconds: _Optional[float] = ..., budget_cut: _Optional[bool] = ..., depth: _Optional[int] = ..., rerooted: _Optional[bool] = ..., reused_nodes: _Optional[int] = ..., deadline_seconds: _Optional[float] = ..., node_budget_hit: _Optional[bool] = ...) -> None: ...
+    prior_fallback: bool
+    def __init__(self, iterations: _Optional[int] = ..., nodes: _Optional[int] = ..., model_calls: _Optional[int] = ..., max_batch: _Optional[int] = ..., mean_batch: _Optional[float] = ..., model_seconds: _Optional[float] = ..., tree_seconds: _Optional[float] = ..., budget_cut: _Optional[bool] = ..., depth: _Optional[int] = ..., rerooted: _Optional[bool] = ..., reused_nodes: _Optional[int] = ..., deadline_seconds: _Optional[float] = ..., node_budget_hit: _Optional[bool] = ..., prior_fallback: _Optional[bool] = ...) -> None: ...
 
 class EndEpisodeRequest(_message.Message):
     __slots__ = ("episode_id",)

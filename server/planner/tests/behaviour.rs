@@ -720,3 +720,86 @@ fn the_best_decision_so_far_counts_the_iterations_done() {
         }
     }
 }
+
+#[test]
+fn a_tree_that_cannot_answer_falls_back_to_the_prior_argmax_and_keeps_its_tree() {
+    let mut ev = WorldEvaluator::new(Peaked);
+    let config = PlannerConfig {
+        root_candidates: 4,
+        ..PlannerConfig::default()
+    };
+    let mut s = EpisodeSearch::new(spec(4), config.clone(), 0).unwrap();
+    assert_eq!(s.requests_to_answer(), 0, "no decision in progress");
+    s.begin_decision(&[0.3], None, Some(20), 0).unwrap();
+    // The root's expansion: code probs, outcome probs, decode; the answer after the third.
+    let Poll::NeedModel(codes) = s.poll(None).unwrap() else {
+        panic!("a tree search starts with a model call")
+    };
+    assert_eq!(s.requests_to_answer(), 3);
+    let Poll::NeedModel(outcomes) = s.poll(Some(ev.evaluate(&codes).unwrap())).unwrap() else {
+        panic!("outcome probs follow")
+    };
+    assert_eq!(outcomes.kind(), RequestKind::OutcomeProbs);
+    assert_eq!(s.requests_to_answer(), 2);
+    assert!(s.can_fall_back() && !s.has_answer());
+    // The outcome probs are never delivered: the search falls back instead.
+    ev.calls.clear();
+    let first = s.fall_back().unwrap();
+    assert_eq!(s.requests_to_answer(), 2);
+    assert!(!s.can_fall_back(), "a fallback does not fall back again");
+    let Poll::NeedModel(req) = first else {
+        panic!("the fallback asks for the prior")
+    };
+    let mut resp = Some(ev.evaluate(&req).unwrap());
+    let d = loop {
+        match s.poll(resp.take()).unwrap() {
+            Poll::NeedModel(r) => resp = Some(ev.evaluate(&r).unwrap()),
+            Poll::Done(d) => break d,
+        }
+    };
+    // The no-search ablation's answer (see no_search_mode_returns_the_prior_argmax_first_action).
+    assert_eq!((d.code, d.action.clone()), (2, vec![0.2]));
+    assert_eq!(
+        ev.calls,
+        vec![(RequestKind::CodeProbs, 1), (RequestKind::DecodeOne, 1)]
+    );
+    assert!(d.stats.prior_fallback, "{:?}", d.stats);
+    // The tree is kept as an aborted one: the same observation resumes it (and can search),
+    // another starts cold.
+    let d2 = decide(&mut ev, &mut s, &[0.3], None, Some(20), 0).unwrap();
+    assert!(
+        d2.stats.resumed && !d2.stats.prior_fallback,
+        "{:?}",
+        d2.stats
+    );
+    assert_eq!(d2.stats.iterations, 20);
+    // With the root expanded there is an answer: falling back is refused, and the decision
+    // goes on untouched.
+    s.begin_decision(&[0.7], None, Some(5), 0).unwrap();
+    let mut resp = None;
+    while !s.has_answer() {
+        let Poll::NeedModel(r) = s.poll(resp.take()).unwrap() else {
+            panic!("decided before the root was expanded")
+        };
+        resp = Some(ev.evaluate(&r).unwrap());
+    }
+    assert_eq!(s.requests_to_answer(), 0);
+    assert!(matches!(s.fall_back(), Err(PlannerError::Protocol(_))));
+    let d3 = plan_from(&mut ev, &mut s, resp);
+    assert!(!d3.stats.resumed && !d3.stats.prior_fallback);
+    assert_eq!(d3.stats.iterations, 5);
+}
+
+/// Finishes a decision whose next poll takes `resp`.
+fn plan_from<E: Evaluator>(
+    ev: &mut E,
+    s: &mut EpisodeSearch,
+    mut resp: Option<ModelResponse>,
+) -> lmap_planner::Decision {
+    loop {
+        match s.poll(resp.take()).unwrap() {
+            Poll::NeedModel(r) => resp = Some(ev.evaluate(&r).unwrap()),
+            Poll::Done(d) => return d,
+        }
+    }
+}

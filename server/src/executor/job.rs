@@ -5,7 +5,9 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::Instant;
 
-use lmap_planner::{Decision, ModelRequest, ModelResponse, Poll, RequestKind};
+use lmap_planner::{
+    Decision, EpisodeSearch, ModelRequest, ModelResponse, PlannerError, Poll, RequestKind,
+};
 
 use super::batching::{Pending, Priority};
 use super::{ActJob, ActOutcome};
@@ -136,11 +138,25 @@ impl Held {
     /// Advances the search with the response to its pending request (None right after
     /// `begin_decision`), catching a panic in the tree code.
     pub fn step(&mut self, resp: Option<ModelResponse>) -> Step {
+        self.drive(|search| search.poll(resp))
+    }
+
+    /// Gives up the tree of a search that cannot answer in time for the prior's answer
+    /// ([`lmap_planner::EpisodeSearch::fall_back`]): the pending request and the rows collected
+    /// for it are dropped; the fallback's first request is the next step.
+    pub fn fall_back(&mut self) -> Step {
+        self.pending = None;
+        self.done_rows = 0;
+        self.parts.clear();
+        self.drive(|search| search.fall_back())
+    }
+
+    fn drive(&mut self, f: impl FnOnce(&mut EpisodeSearch) -> Result<Poll, PlannerError>) -> Step {
         let Some(job) = self.job.as_mut() else {
             return Step::Failed(ServeError::Internal("job already finished".into()));
         };
         let _e = job.span.enter();
-        match catch_unwind(AssertUnwindSafe(|| job.search.poll(resp))) {
+        match catch_unwind(AssertUnwindSafe(|| f(&mut job.search))) {
             Ok(Ok(Poll::NeedModel(r))) => Step::Pending(r),
             Ok(Ok(Poll::Done(d))) => Step::Done(d),
             Ok(Err(e)) => Step::Failed(e.into()),

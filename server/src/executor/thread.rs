@@ -7,7 +7,8 @@
 //! them, drop the jobs whose caller went away (the decision is aborted and the search goes back
 //! to its session), cut those past their hard deadline (best decision so far, or
 //! DEADLINE_EXCEEDED when the root is not expanded yet) and answer early those whose pending
-//! rows cannot be evaluated before it (best decision so far), then run the forward passes that [`plan_batches`] plans for the pending requests and
+//! rows cannot be evaluated before it (best decision so far; a search whose root would come
+//! too late falls back to the prior's answer), then run the forward passes that [`plan_batches`] plans for the pending requests and
 //! hand each search its rows; a search whose request was served in slices gets the whole
 //! response once its last slice is in.
 //!
@@ -48,6 +49,9 @@ pub(super) fn thread_main(
 ) {
     let mut first = true;
     let mut margins = MarginLearner::new(cfg.min_margin_ms);
+    // A warm-up round (every kind at the largest batch) is what a full loop costs: the first
+    // estimate of the loop time, before a loop has been timed.
+    let mut warm_round = None;
     loop {
         let built = catch_unwind(AssertUnwindSafe(&mut factory));
         let mut evaluator = match built {
@@ -61,7 +65,10 @@ pub(super) fn thread_main(
         if first {
             if cfg.warmup {
                 match warmup(evaluator.as_mut(), &spec, &cfg) {
-                    Ok(t) => margins.seed(t),
+                    Ok(t) => {
+                        margins.seed(t);
+                        warm_round = Some(t.as_secs_f64());
+                    }
                     Err(e) => return fail_all(&rx, &state, format!("warm-up failed: {e}")),
                 }
             }
@@ -77,7 +84,7 @@ pub(super) fn thread_main(
             clock: clock.clone(),
             recent: HashMap::new(),
             costs: RowCosts::default(),
-            loop_secs: None,
+            loop_secs: warm_round,
         };
         match catch_unwind(AssertUnwindSafe(|| lp.run(&rx, evaluator.as_mut()))) {
             Ok(true) => return,
@@ -198,7 +205,8 @@ struct Loop<'a> {
     recent: HashMap<usize, Instant>,
     /// What a forward pass costs per row, from the passes run.
     costs: RowCosts,
-    /// Running mean of one loop's passes, seconds (None before the first).
+    /// Running mean of one loop's passes, seconds (from the warm-up's full round until a loop
+    /// is timed; None without a warm-up before the first).
     loop_secs: Option<f64>,
 }
 
@@ -215,6 +223,9 @@ enum Cut {
     /// The hard deadline came first.
     Deadline,
 }
+
+/// A decision ended early (and why), or the error to answer.
+type Answer = Result<(Decision, Cut), ServeError>;
 
 /// How long an episode counts as one that may ask again soon.
 const RECENT: Duration = Duration::from_secs(1);
@@ -409,16 +420,21 @@ impl Loop<'_> {
     /// be served before their hard deadline: the rows that go before it in the passes (by
     /// priority and deadline, the same kind) and its own take that many loops of the recent
     /// loop time. The decision would be the same at the deadline; now, it is on time and its
-    /// rows go to searches that can still use them. Nothing is judged before a loop is timed.
+    /// rows go to searches that can still use them. A search without an answer yet whose root
+    /// would not be expanded a loop before its deadline (its pending request, then one loop per
+    /// call left) falls back to the prior's answer, two one-row calls, instead of answering
+    /// DEADLINE_EXCEEDED at the deadline. Nothing is judged without a loop time (timed, or the
+    /// warm-up's round).
     fn answer_the_unreachable(&mut self, now: Instant) {
         let Some(loop_secs) = self.loop_secs else {
             return;
         };
+        let loops = |n: usize| Duration::from_secs_f64((n as f64 * loop_secs).min(1e6));
         let (ids, wants) = self.pending();
         let max_rows = self.cfg.max_batch_rows as usize;
         let mut order: Vec<usize> = (0..wants.len()).collect();
         order.sort_by_key(|&k| (wants[k].kind, wants[k].priority, wants[k].deadline));
-        let mut early = Vec::new();
+        let (mut early, mut fall_back) = (Vec::new(), Vec::new());
         let (mut kind, mut rows_ahead, mut ahead) = (None, 0usize, 0usize);
         for &k in &order {
             let p = &wants[k];
@@ -426,30 +442,53 @@ impl Loop<'_> {
                 (kind, rows_ahead, ahead) = (Some(p.kind), 0, 0);
             }
             // Without merging, one request per loop; with it, `max_rows` rows per loop.
-            let loops = if max_rows == 0 {
+            let n = if max_rows == 0 {
                 ahead + 1
             } else {
                 (rows_ahead + p.remaining()).div_ceil(max_rows)
             };
-            let finish = now + Duration::from_secs_f64((loops as f64 * loop_secs).min(1e6));
-            let can_answer = self.active[ids[k]]
-                .job()
-                .is_some_and(|j| j.search.has_answer());
-            if finish > p.deadline && can_answer {
-                early.push(ids[k]); // its rows leave the queue
-            } else {
-                rows_ahead += p.remaining();
-                ahead += 1;
-            }
-        }
-        early.sort_unstable_by(|a, b| b.cmp(a));
-        for i in early {
-            let Some(mut d) = self.active[i].job().and_then(|j| j.search.best_so_far()) else {
+            let finish = now + loops(n);
+            let Some(search) = self.active[ids[k]].job().map(|j| &j.search) else {
                 continue;
             };
-            let h = self.active.swap_remove(i);
-            d.stats.budget_cut = true;
-            self.done(h, d, Cut::Doomed);
+            if search.has_answer() {
+                if finish > p.deadline {
+                    early.push(ids[k]); // its rows leave the queue
+                    continue;
+                }
+            } else if search.can_fall_back() {
+                let answer = finish + loops(search.requests_to_answer().saturating_sub(1));
+                if answer + loops(1) > p.deadline {
+                    fall_back.push(ids[k]); // so do these
+                    continue;
+                }
+            }
+            rows_ahead += p.remaining();
+            ahead += 1;
+        }
+        // Answers and failures, removed from `active` from the highest index down.
+        let mut finished: Vec<(usize, Answer)> = Vec::new();
+        for i in fall_back {
+            metrics::counter!(m::FALLBACKS).increment(1);
+            match self.active[i].fall_back() {
+                Step::Pending(r) => self.active[i].pending = Some(r),
+                Step::Done(d) => finished.push((i, Ok((d, Cut::No)))),
+                Step::Failed(e) => finished.push((i, Err(e))),
+            }
+        }
+        for i in early {
+            if let Some(mut d) = self.active[i].job().and_then(|j| j.search.best_so_far()) {
+                d.stats.budget_cut = true;
+                finished.push((i, Ok((d, Cut::Doomed))));
+            }
+        }
+        finished.sort_unstable_by_key(|(i, _)| std::cmp::Reverse(*i));
+        for (i, outcome) in finished {
+            let mut h = self.active.swap_remove(i);
+            match outcome {
+                Ok((d, cut)) => self.done(h, d, cut),
+                Err(e) => h.fail(e),
+            }
         }
     }
 

@@ -365,6 +365,7 @@ impl Core {
                 tree_seconds: s.tree_time.as_secs_f64(),
                 budget_cut: s.budget_cut,
                 node_budget_hit: s.node_budget_hit,
+                prior_fallback: s.prior_fallback,
                 depth: s.depth_built,
                 rerooted: s.rerooted,
                 reused_nodes: s.reused_nodes,

@@ -37,6 +37,9 @@ pub(super) struct ExpansionBatch {
     outcomes: Vec<u32>,
 }
 
+/// Model calls of one expansion: code probs, outcome probs, decode.
+pub(super) const EXPANSION_REQUESTS: usize = 3;
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum BatchStage {
     Codes,
@@ -109,6 +112,15 @@ impl ExpansionBatch {
     /// Decode rows this batch will need (for the budget estimate): Σ codes · N.
     pub(super) fn decode_rows(&self, n_out: usize) -> usize {
         self.n_codes.iter().map(|&c| c as usize).sum::<usize>() * n_out
+    }
+
+    /// Model calls left until the batch's tables are stored, the one it waits for included.
+    pub(super) fn requests_left(&self) -> usize {
+        match self.stage {
+            BatchStage::Codes => EXPANSION_REQUESTS,
+            BatchStage::Outcomes => 2,
+            BatchStage::Decode => 1,
+        }
     }
 
     /// The model call the batch waits for.
@@ -303,6 +315,13 @@ pub(super) struct LevelBatch {
     level: Level,
     batch: ExpansionBatch,
     started: Instant,
+}
+
+impl LevelBatch {
+    /// Model calls left in this level's batch, the one in flight included.
+    pub(super) fn requests_left(&self) -> usize {
+        self.batch.requests_left()
+    }
 }
 
 impl Walk<'_> {

@@ -33,7 +33,7 @@ use crate::sampling;
 use crate::store::{StateStore, TableStore};
 use crate::tree::{Tree, TreeSnapshot};
 
-use expansion::{expect_decoded, expect_probs, Level};
+use expansion::{expect_decoded, expect_probs, Level, EXPANSION_REQUESTS};
 use phase::{Await, Ctx, Flow, Kept, NoSearch, Phase, Stage, Step, Warm};
 use walk::Walk;
 
@@ -273,22 +273,9 @@ impl EpisodeSearch {
     /// any other observation starts cold.
     pub fn abort_decision(&mut self) {
         self.warm = match std::mem::take(&mut self.phase) {
-            Phase::Tree {
-                mut tree, stage, ..
-            } => {
-                match &stage {
-                    Stage::Wait(Await::WidenOutcomes(r, _) | Await::WidenDecode(r, _), _) => {
-                        round::undo_virtual_loss(&mut tree, r.paths())
-                    }
-                    Stage::Wait(Await::Expand(leaves, _), _) => {
-                        round::undo_virtual_loss(&mut tree, leaves.paths())
-                    }
-                    _ => {}
-                }
-                Some(tree)
-            }
-            Phase::Idle => self.warm.take().map(|w| w.tree),
-            Phase::NoSearch { .. } => None,
+            Phase::Tree { tree, stage, .. } => Some(unwind(tree, &stage)),
+            // No search, or one that fell back from its tree: keep the tree it had.
+            Phase::Idle | Phase::NoSearch { .. } => self.warm.take().map(|w| w.tree),
         }
         .map(|tree| Warm {
             tree,
@@ -296,6 +283,64 @@ impl EpisodeSearch {
         });
         if self.warm.is_none() {
             self.discard();
+        }
+    }
+
+    /// Whether the decision in progress is a tree search that cannot answer yet (its root is
+    /// not expanded), so that [`EpisodeSearch::fall_back`] applies.
+    pub fn can_fall_back(&self) -> bool {
+        matches!(&self.phase, Phase::Tree { tree, .. } if decide::best_root_child(tree).is_none())
+    }
+
+    /// Answers the decision in progress without search, when its tree cannot answer in time:
+    /// the prior's most likely code at the observation, decoded (as `no_search` does; two small
+    /// model calls instead of the root's expansion). The tree built so far is kept as an aborted
+    /// one, so a decision at the same observation resumes it; `stats.prior_fallback` says so
+    /// (and `budget_cut`: the clock is why a search falls back).
+    /// The request in flight, if any, is abandoned; returns the first request of the fallback.
+    pub fn fall_back(&mut self) -> Result<Poll, PlannerError> {
+        if !self.can_fall_back() {
+            return Err(PlannerError::Protocol(
+                "fall_back needs a tree decision whose root is not expanded",
+            ));
+        }
+        let Phase::Tree {
+            mut ctx,
+            tree,
+            stage,
+        } = std::mem::take(&mut self.phase)
+        else {
+            return Err(PlannerError::Protocol("fall_back without a tree decision"));
+        };
+        self.warm = Some(Warm {
+            tree: unwind(tree, &stage),
+            kept: Kept::Aborted,
+        });
+        ctx.stats.prior_fallback = true;
+        ctx.stats.budget_cut = true;
+        self.phase = Phase::NoSearch {
+            ctx,
+            stage: Stage::Run(()),
+        };
+        self.poll(None)
+    }
+
+    /// Model calls still to be answered, the one in flight included, before the decision in
+    /// progress can answer: 0 once it can ([`EpisodeSearch::has_answer`]) or when none is in
+    /// progress; else what is left of the root's expansion, or of the no-search decode.
+    pub fn requests_to_answer(&self) -> usize {
+        match &self.phase {
+            Phase::Idle => 0,
+            Phase::NoSearch { stage, .. } => match stage {
+                Stage::Run(()) | Stage::Wait(NoSearch::Probs, _) => 2,
+                Stage::Wait(NoSearch::Decode(_), _) => 1,
+            },
+            Phase::Tree { tree, .. } if decide::best_root_child(tree).is_some() => 0,
+            Phase::Tree { stage, .. } => match stage {
+                Stage::Wait(Await::Level(lb), _) => lb.requests_left(),
+                Stage::Wait(Await::Expand(_, batch), _) => batch.requests_left(),
+                _ => EXPANSION_REQUESTS,
+            },
         }
     }
 
@@ -482,6 +527,21 @@ impl EpisodeSearch {
         };
         Ok(Poll::NeedModel(req))
     }
+}
+
+/// The tree of a decision that stops at `stage`, with the virtual loss of the selections still
+/// in flight undone.
+fn unwind(mut tree: Tree, stage: &Stage<Step, Await>) -> Tree {
+    match stage {
+        Stage::Wait(Await::WidenOutcomes(r, _) | Await::WidenDecode(r, _), _) => {
+            round::undo_virtual_loss(&mut tree, r.paths())
+        }
+        Stage::Wait(Await::Expand(leaves, _), _) => {
+            round::undo_virtual_loss(&mut tree, leaves.paths())
+        }
+        _ => {}
+    }
+    tree
 }
 
 /// Drives `search` to its decision, answering every request with `evaluator`.

@@ -101,6 +101,9 @@ pub struct SearchStats {
     pub reused_tables: u32,
     /// The decision resumed the tree of an aborted one at the same observation.
     pub resumed: bool,
+    /// The tree could not answer before the deadline: the decision is the prior's most likely
+    /// code decoded at the observation, without search ([`crate::EpisodeSearch::fall_back`]).
+    pub prior_fallback: bool,
 }
 
 /// The answer of one decision.
