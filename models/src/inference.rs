@@ -17,13 +17,14 @@
 
 use std::cell::Cell;
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 use tch::Kind;
 
 pub use lmap_planner::DecodedBatch;
 
-use crate::checkpoint::Checkpoint;
+use crate::checkpoint::{Checkpoint, Manifest};
 use crate::engine::{keep_freed_memory, Cache, FusedDecoder, FusedPrior};
 use crate::ModelError;
 
@@ -82,7 +83,7 @@ impl InferenceOptions {
     }
 }
 
-/// Work actually done since the model was loaded (or [`InferenceModel::reset_counters`]).
+/// Work actually done since the model was loaded (or [`Inference::reset_counters`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct WorkCounters {
     /// Rows requested, over all calls.
@@ -93,13 +94,47 @@ pub struct WorkCounters {
     pub decoder_tokens: u64,
 }
 
-/// A checkpoint ready to serve: weights frozen, the engine's copies at the chosen precision.
-pub struct InferenceModel {
-    pub checkpoint: Checkpoint,
+/// A checkpoint's weights as the engine runs them, at one precision, with the manifest they
+/// serve (shapes, codebook, normalization) and the options: immutable once built (every pass
+/// reads them through `&self`), so that one copy behind an `Arc` serves every planner thread.
+pub struct PackedModel {
+    pub manifest: Manifest,
     pub options: InferenceOptions,
     prior: FusedPrior,
     decoder: FusedDecoder,
+}
+
+impl PackedModel {
+    /// The engine's copies of `checkpoint`'s weights at `options.precision`.
+    pub fn new(checkpoint: &Checkpoint, options: InferenceOptions) -> Self {
+        let kind = match options.precision {
+            Precision::F32 => Kind::Float,
+            Precision::Bf16 => Kind::BFloat16,
+        };
+        Self {
+            manifest: checkpoint.manifest.clone(),
+            options,
+            prior: FusedPrior::new(&checkpoint.prior, kind),
+            decoder: FusedDecoder::new(&checkpoint.vqvae, kind),
+        }
+    }
+}
+
+/// Batched inference over packed weights that may be shared, with this user's own work
+/// counters: a `Cell`, so one user per thread, each with its own `Inference` over the same
+/// `Arc<PackedModel>`.
+pub struct Inference {
+    packed: Arc<PackedModel>,
     counters: Cell<WorkCounters>,
+}
+
+/// A checkpoint ready to serve: its [`Inference`] (which it dereferences to) and the checkpoint
+/// the weights were packed from, which a change of precision repacks and the tests hold the
+/// engine to. A server keeps only the [`Inference`] ([`InferenceModel::into_inference`]): the
+/// checkpoint's tensors would be a second copy of the weights.
+pub struct InferenceModel {
+    pub checkpoint: Checkpoint,
+    inference: Inference,
 }
 
 /// Distinct rows by exact bit pattern: (index of each distinct row's first occurrence, the
@@ -155,42 +190,68 @@ impl InferenceModel {
         keep_freed_memory();
         checkpoint.vqvae_vs.freeze();
         checkpoint.prior_vs.freeze();
-        let (prior, decoder) = Self::engine(&checkpoint, options.precision);
+        let packed = Arc::new(PackedModel::new(&checkpoint, options));
         Self {
             checkpoint,
-            options,
-            prior,
-            decoder,
+            inference: Inference::new(packed),
+        }
+    }
+
+    /// Repacks the weights at `precision` (nothing when it is the current one).
+    pub fn set_precision(&mut self, precision: Precision) {
+        let options = self.options();
+        if precision != options.precision {
+            let options = InferenceOptions {
+                precision,
+                ..options
+            };
+            self.inference.packed = Arc::new(PackedModel::new(&self.checkpoint, options));
+        }
+    }
+
+    /// The inference alone, the checkpoint's tensors freed.
+    pub fn into_inference(self) -> Inference {
+        self.inference
+    }
+}
+
+impl std::ops::Deref for InferenceModel {
+    type Target = Inference;
+    fn deref(&self) -> &Inference {
+        &self.inference
+    }
+}
+
+impl From<InferenceModel> for Inference {
+    fn from(m: InferenceModel) -> Inference {
+        m.into_inference()
+    }
+}
+
+impl Inference {
+    /// A user of `packed`, its counters at zero.
+    pub fn new(packed: Arc<PackedModel>) -> Self {
+        Self {
+            packed,
             counters: Cell::new(WorkCounters::default()),
         }
     }
 
-    /// The engine's copies of the weights at `precision`.
-    fn engine(checkpoint: &Checkpoint, precision: Precision) -> (FusedPrior, FusedDecoder) {
-        let kind = match precision {
-            Precision::F32 => Kind::Float,
-            Precision::Bf16 => Kind::BFloat16,
-        };
-        (
-            FusedPrior::new(&checkpoint.prior, kind),
-            FusedDecoder::new(&checkpoint.vqvae, kind),
-        )
+    /// The packed weights, to share with another thread's [`Inference::new`].
+    pub fn packed(&self) -> &Arc<PackedModel> {
+        &self.packed
     }
-
-    /// Rebuilds the engine's copies of the weights at `precision` (nothing when it is the current
-    /// one).
-    pub fn set_precision(&mut self, precision: Precision) {
-        if precision != self.options.precision {
-            (self.prior, self.decoder) = Self::engine(&self.checkpoint, precision);
-            self.options.precision = precision;
-        }
+    pub fn manifest(&self) -> &Manifest {
+        &self.packed.manifest
     }
-
+    pub fn options(&self) -> InferenceOptions {
+        self.packed.options
+    }
     pub fn obs_dim(&self) -> usize {
-        self.checkpoint.manifest.shape.obs_dim
+        self.packed.manifest.shape.obs_dim
     }
     pub fn codebook_size(&self) -> usize {
-        self.checkpoint.manifest.model.codebook_size
+        self.packed.manifest.model.codebook_size
     }
     pub fn counters(&self) -> WorkCounters {
         self.counters.get()
@@ -252,7 +313,7 @@ impl InferenceModel {
     /// and, when merging, every requested row's index among them.
     fn rows(&self, states: &[f32], codes: &[&[u32]]) -> (Vec<usize>, Option<Vec<usize>>, usize) {
         let n = states.len() / self.obs_dim();
-        let (rows, inverse) = if self.options.merge_duplicates {
+        let (rows, inverse) = if self.packed.options.merge_duplicates {
             let (firsts, inverse) = distinct((0..n).map(|i| self.key(states, codes, i)));
             (firsts, Some(inverse))
         } else {
@@ -265,7 +326,7 @@ impl InferenceModel {
     /// `f` over consecutive chunks of at most `chunk_rows` of `rows`, outputs concatenated.
     fn chunked<T>(&self, rows: &[usize], mut f: impl FnMut(&[usize]) -> Vec<T>) -> Vec<T> {
         let mut out = Vec::new();
-        for chunk in rows.chunks(self.options.chunk_rows.max(1)) {
+        for chunk in rows.chunks(self.packed.options.chunk_rows.max(1)) {
             out.extend(f(chunk));
         }
         out
@@ -283,8 +344,8 @@ impl InferenceModel {
     fn prior_prefixes(&self, states: &[f32], rows: &[usize]) -> Cache {
         let o = self.obs_dim();
         let parts = rows
-            .chunks(self.options.chunk_rows.max(1))
-            .map(|c| self.prior.first(&pick(states, o, c), false).1)
+            .chunks(self.packed.options.chunk_rows.max(1))
+            .map(|c| self.packed.prior.first(&pick(states, o, c), false).1)
             .collect();
         Cache::concat(parts).expect("at least one row")
     }
@@ -294,7 +355,9 @@ impl InferenceModel {
         let n = self.check_states(states)?;
         let (rows, inverse, real) = self.rows(states, &[]);
         let o = self.obs_dim();
-        let probs = self.chunked(&rows, |c| self.prior.first(&pick(states, o, c), true).0);
+        let probs = self.chunked(&rows, |c| {
+            self.packed.prior.first(&pick(states, o, c), true).0
+        });
         self.count(n, real, 0);
         Ok(Self::expand(&probs, self.codebook_size(), &inverse, n))
     }
@@ -305,7 +368,7 @@ impl InferenceModel {
         self.check_codes("codes", codes, n)?;
         let (rows, inverse, real) = self.rows(states, &[codes]);
         let o = self.obs_dim();
-        let (probs, tokens) = if self.options.share_prefixes {
+        let (probs, tokens) = if self.packed.options.share_prefixes {
             // Position 0 once per distinct state, then one position per row.
             let (prefixes, of_row) = distinct(rows.iter().map(|&r| self.key(states, &[], r)));
             let n_prefixes = prefixes.len();
@@ -315,16 +378,19 @@ impl InferenceModel {
             let probs = self.chunked(&rows, |c| {
                 let of = &of_row[start..start + c.len()];
                 start += c.len();
-                self.prior
+                self.packed
+                    .prior
                     .second(&pick(codes, 1, c), &pick(states, o, c), &cache, of)
             });
             (probs, n_prefixes + real)
         } else {
             let probs = self.chunked(&rows, |c| {
                 let s = pick(states, o, c);
-                let past = self.prior.first(&s, false).1;
+                let past = self.packed.prior.first(&s, false).1;
                 let own: Vec<usize> = (0..c.len()).collect();
-                self.prior.second(&pick(codes, 1, c), &s, &past, &own)
+                self.packed
+                    .prior
+                    .second(&pick(codes, 1, c), &s, &past, &own)
             });
             (probs, 2 * real)
         };
@@ -345,8 +411,8 @@ impl InferenceModel {
             self.check_codes("outcomes", out, n)?;
         }
         let o = self.obs_dim();
-        let od = self.decoder.output_dim();
-        let dec = &self.decoder;
+        let od = self.packed.decoder.output_dim();
+        let dec = &self.packed.decoder;
         let (token0, token1, tokens) = match outcomes {
             None => {
                 let (rows, inverse, real) = self.rows(states, &[codes]);
@@ -357,7 +423,7 @@ impl InferenceModel {
             }
             Some(outs) => {
                 let (rows, inverse, real) = self.rows(states, &[codes, outs]);
-                if self.options.share_prefixes {
+                if self.packed.options.share_prefixes {
                     // Token 0 once per distinct (s, z), token 1 per row from its prefix's cache.
                     let (prefixes, of_row) =
                         distinct(rows.iter().map(|&r| self.key(states, &[codes], r)));
@@ -365,7 +431,7 @@ impl InferenceModel {
                     let prefix_rows = padded(prefixes.iter().map(|&p| rows[p]).collect());
                     let mut firsts = Vec::new();
                     let mut caches = Vec::new();
-                    for c in prefix_rows.chunks(self.options.chunk_rows.max(1)) {
+                    for c in prefix_rows.chunks(self.packed.options.chunk_rows.max(1)) {
                         let (t, cache) = dec.first(&pick(states, o, c), &pick(codes, 1, c));
                         firsts.extend(t);
                         caches.push(cache);
@@ -401,14 +467,14 @@ impl InferenceModel {
             }
         };
         self.count(n, 0, tokens);
-        let shape = self.checkpoint.manifest.shape;
+        let shape = self.packed.manifest.shape;
         let m = shape.macro_dim();
         let column = |rows: &[f32], at: usize, len: usize| -> Vec<f32> {
             rows.chunks_exact(od)
                 .flat_map(|r| r[at..at + len].iter().copied())
                 .collect()
         };
-        let norm = &self.checkpoint.manifest.normalization;
+        let norm = &self.packed.manifest.normalization;
         let mut decoded = DecodedBatch {
             r0: column(&token0, 0, 1),
             s0: column(&token0, 1, o),

@@ -21,7 +21,7 @@ pub mod vqvae;
 pub use checkpoint::{Checkpoint, Manifest};
 pub use config::{EnvConfig, ModelConfig, TokenShape};
 pub use dataset::{Normalizer, RawDataset, TokenDataset};
-pub use inference::{DecodedBatch, InferenceModel};
+pub use inference::{DecodedBatch, Inference, InferenceModel, PackedModel};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {

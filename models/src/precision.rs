@@ -269,7 +269,7 @@ pub fn measure(model: &mut InferenceModel) -> Result<Timings, ModelError> {
         m.decode(&decode_states, &decode_codes, Some(&outcomes))?;
         Ok(t.elapsed().as_secs_f64() * 1e3)
     };
-    let before = model.options.precision;
+    let before = model.options().precision;
     let counters = model.counters();
     let median = |p: Precision, m: &mut InferenceModel| -> Result<f64, ModelError> {
         m.set_precision(p);

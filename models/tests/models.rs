@@ -294,6 +294,35 @@ fn the_inference_api_returns_distributions_and_raw_unit_macros_and_names_bad_inp
     assert!(err.contains("codebook"), "{err}");
 }
 
+#[test]
+fn one_packed_copy_of_the_weights_serves_several_threads_each_counting_its_own_work() {
+    use lmap_models::measure::hopper_manifest;
+    use lmap_models::{Inference, InferenceModel};
+    let ckpt = Checkpoint::untrained(
+        hopper_manifest(lmap_models::ModelConfig::cpu()),
+        Device::Cpu,
+    )
+    .unwrap();
+    let model = InferenceModel::new(ckpt);
+    let states = vec![0.25f32; 3 * model.obs_dim()];
+    let want = model.code_probs(&states).unwrap();
+    // The checkpoint's tensors are freed: the packed weights stand alone.
+    let model = model.into_inference();
+    let packed = model.packed().clone();
+    std::thread::scope(|s| {
+        for _ in 0..2 {
+            let (packed, states, want) = (packed.clone(), &states, &want);
+            s.spawn(move || {
+                let own = Inference::new(packed);
+                assert_eq!(&own.code_probs(states).unwrap(), want);
+                assert_eq!(own.counters().rows_requested, 3);
+            });
+        }
+    });
+    assert_eq!(model.counters().rows_requested, 3);
+    assert!(std::sync::Arc::ptr_eq(model.packed(), &packed));
+}
+
 // bf16 inference against f32 (the f32 engine and the training graph): the largest absolute
 // difference over the 300 rows below on the tiny checkpoint. Measured over six runs (x86-64 with
 // AVX-512, MKL's bf16 products; the tiny training is not bit-reproducible run to run):
@@ -495,7 +524,7 @@ fn precision_resolution_builds_the_chosen_precision_and_measurement_leaves_the_m
     )
     .unwrap();
     assert_eq!(
-        (model.options.precision, r.precision),
+        (model.options().precision, r.precision),
         (Precision::F32, Precision::F32)
     );
     assert!(r.timings.is_none());
@@ -509,8 +538,8 @@ fn precision_resolution_builds_the_chosen_precision_and_measurement_leaves_the_m
         },
     )
     .unwrap();
-    assert_eq!(model.options.precision, Precision::Bf16);
-    assert_eq!(model.options.chunk_rows, 64);
+    assert_eq!(model.options().precision, Precision::Bf16);
+    assert_eq!(model.options().chunk_rows, 64);
     assert!(r.warning.is_some());
     // The measurement runs both precisions and puts the model back, counters included.
     let states = vec![0.25f32; 2 * model.obs_dim()];
@@ -519,7 +548,7 @@ fn precision_resolution_builds_the_chosen_precision_and_measurement_leaves_the_m
     let t = measure(&mut model).unwrap();
     assert!(t.f32_ms.is_finite() && t.f32_ms > 0.0, "{t:?}");
     assert!(t.bf16_ms.is_finite() && t.bf16_ms > 0.0, "{t:?}");
-    assert_eq!(model.options.precision, Precision::Bf16);
+    assert_eq!(model.options().precision, Precision::Bf16);
     assert_eq!(model.counters(), counters);
     assert_eq!(model.code_probs(&states).unwrap(), before);
     // Auto on a CPU reported as native measures and takes one of the two.
@@ -535,6 +564,6 @@ fn precision_resolution_builds_the_chosen_precision_and_measurement_leaves_the_m
     )
     .unwrap();
     assert!(r.timings.is_some(), "{r:?}");
-    assert_eq!(model.options.precision, r.precision);
+    assert_eq!(model.options().precision, r.precision);
     assert!(r.reason.contains("ms vs"), "{}", r.reason);
 }

@@ -1,24 +1,30 @@
-//! The planner's [`Evaluator`] backed by a loaded L-MAP checkpoint (tch, on the calling thread).
+//! The planner's [`Evaluator`] backed by a loaded L-MAP checkpoint's packed weights (shared by
+//! every planner thread) and its own work counters.
 
 use lmap_models::transformer::block_flops_per_token;
-use lmap_models::InferenceModel;
+use lmap_models::Inference;
 
 use lmap_planner::{EvalError, Evaluator, ModelRequest, ModelResponse, ModelSpec, RequestKind};
 
-/// A checkpoint answering planner requests. Owns libtorch state, so it lives on one thread.
+/// A checkpoint answering planner requests; one per planner thread (its counters are not
+/// shared), the weights shared.
 pub struct ModelEvaluator {
-    pub model: InferenceModel,
+    pub model: Inference,
 }
 
 impl ModelEvaluator {
-    pub fn new(model: InferenceModel) -> Self {
-        Self { model }
+    /// From an [`Inference`] or a whole [`lmap_models::InferenceModel`] (whose checkpoint is
+    /// then dropped: serving needs only the packed weights).
+    pub fn new(model: impl Into<Inference>) -> Self {
+        Self {
+            model: model.into(),
+        }
     }
 
     /// Floating-point operations of one row of a request of this kind (matrix products only:
     /// blocks, prior head, decoder mixing and prediction layers).
     pub fn flops_per_row(&self, kind: RequestKind) -> f64 {
-        let m = &self.model.checkpoint.manifest;
+        let m = &self.model.manifest();
         let (e, k) = (m.model.width as f64, m.model.codebook_size as f64);
         let prior_token = block_flops_per_token(m.model.prior_layers, m.model.width) + 2.0 * e * k;
         let decoder_token = block_flops_per_token(m.model.decoder_layers, m.model.width)
@@ -35,7 +41,7 @@ impl ModelEvaluator {
 
 impl Evaluator for ModelEvaluator {
     fn spec(&self) -> ModelSpec {
-        let m = &self.model.checkpoint.manifest;
+        let m = &self.model.manifest();
         ModelSpec {
             obs_dim: m.shape.obs_dim,
             act_dim: m.shape.act_dim,

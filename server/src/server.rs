@@ -75,7 +75,7 @@ impl Backend {
     ) -> Result<Backend, ServerError> {
         use lmap_models::inference::InferenceOptions;
         use lmap_models::precision::{self, CpuBf16, PrecisionSetting};
-        use lmap_models::{Checkpoint, InferenceModel};
+        use lmap_models::Checkpoint;
         let err = |e: lmap_models::ModelError| ServerError::Checkpoint {
             path: dir.display().to_string(),
             message: e.to_string(),
@@ -135,31 +135,21 @@ impl Backend {
         if let Some(w) = &resolved.warning {
             tracing::warn!(precision = resolved.precision.name(), "{w}");
         }
-        let precision = resolved.precision;
         let identity = ModelIdentity {
             env_id: man.env.env_id.clone(),
             name,
             digest,
-            precision: precision.name().into(),
+            precision: resolved.precision.name().into(),
             precision_reason: resolved.reason,
         };
-        let path = dir.to_path_buf();
-        let mut first = Some(model);
+        // The checkpoint's tensors are dropped: every planner thread reads the one packed copy.
+        let packed = model.into_inference().packed().clone();
         let factory: EvaluatorFactory = Box::new(move || {
             // A per-thread setting of libtorch, so it is made on the planner thread.
             lmap_models::set_threads(threads);
-            let _guard = tch::no_grad_guard();
-            let model = match first.take() {
-                Some(m) => m,
-                // A rebuild (after a panic): the precision already chosen.
-                None => InferenceModel::with_options(
-                    Checkpoint::load(&path, tch::Device::Cpu).map_err(|e| e.to_string())?,
-                    InferenceOptions {
-                        precision,
-                        ..options
-                    },
-                ),
-            };
+            // A rebuild after a panic needs no reload: the packed weights are immutable, and a
+            // new evaluator has fresh counters.
+            let model = lmap_models::Inference::new(packed.clone());
             Ok(Box::new(crate::model::ModelEvaluator::new(model)) as Box<dyn Evaluator>)
         });
         Ok(Backend {
