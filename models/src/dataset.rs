@@ -11,6 +11,9 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use sha2::{Digest, Sha256};
 
+use hdf5::dataset::Layout;
+use hdf5::types::TypeDescriptor;
+
 use crate::config::{EnvConfig, TokenShape};
 use crate::ModelError;
 
@@ -128,28 +131,79 @@ impl RawDataset {
                 ModelError::Dataset(format!("{key}: {what} {}", path.display()))
             })
         };
-        // A dataset's header can claim any shape; its values are allocated before they are read.
-        // Refuse shapes whose values could not come from this file even compressed 1024×
-        // (unwritten chunks read as fill values: a tiny file can claim terabytes).
+        // What a dataset's header claims is checked before libhdf5 reads its values: a corrupt
+        // header makes libhdf5 allocate (or copy) whatever it claims.
         let file_bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-        let plausible = |key: &str, ds: &hdf5::Dataset, value_bytes: u64| {
+        let readable = |key: &str, ds: &hdf5::Dataset, flags: bool| {
+            let fail = |why: String| Err(ModelError::Dataset(format!("{key}: {why}")));
+            // Numbers (and h5py's bool enum for flags) only: a float or integer type of any
+            // other size (e.g. a 4 GB "float") sizes libhdf5's conversion buffer.
+            let kind = ds.dtype().and_then(|t| t.to_descriptor());
+            let element = match kind {
+                Ok(TypeDescriptor::Integer(s) | TypeDescriptor::Unsigned(s)) => s as u64,
+                Ok(TypeDescriptor::Float(s)) => s as u64,
+                Ok(TypeDescriptor::Boolean) if flags => 1,
+                Ok(other) => return fail(format!("datatype {other} is not a number")),
+                Err(e) => return fail(format!("an unreadable datatype ({e})")),
+            };
+            // Unwritten chunks read as fill values, so a tiny file can claim terabytes; refuse
+            // shapes whose values could not come from this file even compressed 1024×.
             let values = ds
                 .shape()
                 .iter()
                 .try_fold(1u64, |n, &d| n.checked_mul(d as u64));
             let limit = file_bytes.saturating_mul(1024).saturating_add(64 << 20);
-            match values.and_then(|n| n.checked_mul(value_bytes)) {
-                Some(b) if b <= limit => Ok(()),
-                _ => Err(ModelError::Dataset(format!(
-                    "{key}: shape {:?} claims more values than a {file_bytes}-byte file can hold",
+            let needed = match values.and_then(|n| n.checked_mul(element.max(4))) {
+                Some(b) if b <= limit => values.unwrap_or(0) * element,
+                _ => {
+                    return fail(format!(
+                        "shape {:?} claims more values than a {file_bytes}-byte file can hold",
+                        ds.shape()
+                    ))
+                }
+            };
+            // A compact dataset's values live in its header, and libhdf5 (1.10) copies as many
+            // bytes as the dataspace needs out of a buffer of the size the layout message
+            // records: a larger dataspace reads past it (a segmentation fault). Contiguous
+            // storage recorded smaller than the shape needs is read past its end as well (other
+            // objects' bytes; libhdf5 keeps the read within the superblock's end of file, and
+            // the end check below only restates that). External files and virtual datasets
+            // would read other files: D4RL files have neither.
+            let dcpl = ds
+                .create_plist()
+                .map_err(|e| ModelError::Dataset(format!("{key}: unreadable layout ({e})")))?;
+            if !dcpl.external().is_empty() {
+                return fail("stored in external files, which are not read".into());
+            }
+            let stored = ds.storage_size();
+            match dcpl.layout() {
+                Layout::Compact if stored != needed => fail(format!(
+                    "compact storage of {stored} bytes, but shape {:?} needs {needed}",
                     ds.shape()
-                ))),
+                )),
+                Layout::Contiguous => match ds.offset() {
+                    Some(at) if stored < needed => fail(format!(
+                        "contiguous storage of {stored} bytes at {at}, but shape {:?} needs \
+                         {needed}",
+                        ds.shape()
+                    )),
+                    Some(at) if at.checked_add(needed).is_none_or(|end| end > file_bytes) => {
+                        fail(format!(
+                            "contiguous storage of {needed} bytes at {at} lies beyond the end \
+                             of the {file_bytes}-byte file"
+                        ))
+                    }
+                    _ => Ok(()),
+                },
+                Layout::Compact | Layout::Chunked => Ok(()),
+                #[allow(unreachable_patterns)]
+                _ => fail("a virtual dataset, which is not read".into()),
             }
         };
         let floats =
             |key: &str, want_rank: &[usize]| -> Result<(Vec<f32>, Vec<usize>), ModelError> {
                 let ds = dataset(key)?;
-                plausible(key, &ds, 4)?;
+                readable(key, &ds, false)?;
                 let shape = ds.shape();
                 if !want_rank.contains(&shape.len()) {
                     return Err(ModelError::Dataset(format!(
@@ -163,7 +217,7 @@ impl RawDataset {
             };
         let flags = |key: &str| -> Result<Vec<bool>, ModelError> {
             let ds = dataset(key)?;
-            plausible(key, &ds, 4)?;
+            readable(key, &ds, true)?;
             let is_bool = matches!(
                 ds.dtype().and_then(|t| t.to_descriptor()),
                 Ok(hdf5::types::TypeDescriptor::Boolean)

@@ -212,3 +212,68 @@ fn an_hdf5_dataset_claiming_more_values_than_the_file_holds_is_refused_before_re
     assert!(e.contains("observations: shape"), "{e}");
     assert!(e.contains("more values than"), "{e}");
 }
+
+/// Replaces the one occurrence of `from` in the file's bytes by `to` (a header field of a file
+/// written here: v1 object headers carry no checksum, so an edited header still opens).
+fn patch_hdf5(path: &Path, from: &[u8], to: &[u8]) {
+    let mut bytes = std::fs::read(path).unwrap();
+    let at = bytes
+        .windows(from.len())
+        .position(|w| w == from)
+        .expect("the field to patch");
+    bytes[at..at + to.len()].copy_from_slice(to);
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn a_compact_hdf5_dataset_smaller_than_its_shape_is_refused_before_reading() {
+    // Found by the dataset_validate fuzzer as a segmentation fault in libhdf5 1.10
+    // (H5D__contig_read → H5D__select_read → H5VM_memcpyvv): a compact dataset's values live in
+    // its header, and libhdf5 copies as many bytes as the dataspace needs out of a buffer of the
+    // size the layout message records. Here 60 bytes of values under a [4000000, 3] dataspace.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("d.hdf5");
+    {
+        let f = hdf5::File::create(&path).unwrap();
+        let v: Vec<f32> = (0..15).map(|i| i as f32).collect();
+        f.new_dataset::<f32>()
+            .shape([5, 3])
+            .layout(hdf5::dataset::Layout::Compact)
+            .create("observations")
+            .unwrap()
+            .write_raw(&v)
+            .unwrap();
+    }
+    let dims = |n: u64| [n.to_le_bytes(), 3u64.to_le_bytes()].concat();
+    // The dataspace message's dimensions (the first match; its maximum dimensions follow).
+    patch_hdf5(&path, &dims(5), &dims(4_000_000));
+    let e = read_err(&path);
+    assert!(
+        e.contains("observations: compact storage of 60 bytes"),
+        "{e}"
+    );
+}
+
+#[test]
+fn an_hdf5_float_type_of_absurd_size_is_refused_before_reading() {
+    // Found by the dataset_validate fuzzer as an out-of-memory abort: a float datatype whose
+    // header claims 4294967295-byte values made libhdf5 allocate (and zero) conversion buffers
+    // of that size in H5Dread.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("d.hdf5");
+    write_raw_hdf5(&path, |f| {
+        f.unlink("observations").unwrap();
+        f.new_dataset::<f64>()
+            .shape([200, 2])
+            .create("observations")
+            .unwrap();
+    });
+    // The only IEEE float64 (LE) datatype message: class 1 version 1, bit field, size 8.
+    patch_hdf5(
+        &path,
+        &[0x11, 0x20, 0x3f, 0x00, 8, 0, 0, 0, 0, 0, 64, 0],
+        &[0x11, 0x20, 0x3f, 0x00, 0xff, 0xff, 0xff, 0xff],
+    );
+    let e = read_err(&path);
+    assert!(e.contains("observations: an unreadable datatype"), "{e}");
+}
