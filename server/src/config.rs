@@ -140,23 +140,36 @@ impl Default for LimitsConfig {
     }
 }
 
-/// The model executor (planner thread).
+/// Planner threads at most (`executor.planner_threads`).
+pub const MAX_PLANNER_THREADS: u32 = 64;
+
+/// One planner thread per CPU the process may run on, at most [`MAX_PLANNER_THREADS`].
+pub fn default_planner_threads() -> u32 {
+    std::thread::available_parallelism()
+        .map_or(1, |n| n.get() as u32)
+        .min(MAX_PLANNER_THREADS)
+}
+
+/// The model executor (the planner threads).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ExecutorConfig {
+    /// Planner threads, each with its own episodes (placed at StartEpisode on the one with the
+    /// fewest), their searches and their forward passes; the weights are shared.
+    pub planner_threads: u32,
     /// Rows of one forward pass at most, merged across episodes. 0 = no cross-episode batching
     /// (every search's request is its own forward pass, no waiting).
     pub max_batch_rows: u32,
     /// How long the planner thread waits for more requests before running a batch that is not
     /// full, microseconds.
     pub max_wait_us: u64,
-    /// Acts queued for the planner thread at most (RESOURCE_EXHAUSTED beyond).
+    /// Acts queued for one planner thread at most (RESOURCE_EXHAUSTED beyond).
     pub queue_capacity: u32,
     /// Smallest deadline safety margin, milliseconds (the learned margin is never below it).
     pub min_margin_ms: f64,
     /// Run one forward pass per request kind and batch-size bucket before reporting SERVING.
     pub warmup: bool,
-    /// libtorch intra-op threads of the planner thread. One: two spinning OpenMP threads on
+    /// libtorch intra-op threads of each planner thread. One: two spinning OpenMP threads on
     /// two shared cores are many times slower than one.
     pub intra_op_threads: u32,
     /// Inference precision: "auto" (bf16 where the CPU has AMX-BF16 or AVX512-BF16 and a warm-up
@@ -168,6 +181,7 @@ pub struct ExecutorConfig {
 impl Default for ExecutorConfig {
     fn default() -> Self {
         ExecutorConfig {
+            planner_threads: default_planner_threads(),
             max_batch_rows: 256,
             max_wait_us: 200,
             queue_capacity: 4096,
@@ -374,10 +388,14 @@ pub struct Args {
     /// Microseconds to wait for more requests before running a partial batch [default: 200].
     #[arg(long, env = "LMAP_MAX_WAIT_US")]
     pub max_wait_us: Option<u64>,
-    /// Acts queued for the planner thread at most [default: 4096].
+    /// Acts queued for one planner thread at most [default: 4096].
     #[arg(long, env = "LMAP_QUEUE_CAPACITY")]
     pub queue_capacity: Option<u32>,
-    /// libtorch intra-op threads of the planner thread [default: 1].
+    /// Planner threads (each its own episodes and forward passes, the weights shared)
+    /// [default: the CPUs available, at most 64].
+    #[arg(long, env = "LMAP_PLANNER_THREADS")]
+    pub planner_threads: Option<u32>,
+    /// libtorch intra-op threads of each planner thread [default: 1].
     #[arg(long, env = "LMAP_INTRA_OP_THREADS")]
     pub intra_op_threads: Option<u32>,
     /// Inference precision: auto (bf16 only where the CPU has AMX-BF16/AVX512-BF16 and it
@@ -466,6 +484,7 @@ impl ServerConfig {
             max_batch_rows => executor.max_batch_rows,
             max_wait_us => executor.max_wait_us,
             queue_capacity => executor.queue_capacity,
+            planner_threads => executor.planner_threads,
             intra_op_threads => executor.intra_op_threads,
         );
         if let Some(p) = &a.precision {
@@ -501,6 +520,12 @@ impl ServerConfig {
     /// Range checks of every option that the planner does not check itself.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let x = &self.executor;
+        if !(1..=MAX_PLANNER_THREADS).contains(&x.planner_threads) {
+            return Err(invalid(
+                "executor.planner_threads",
+                format!("must lie in 1..={MAX_PLANNER_THREADS}"),
+            ));
+        }
         if !(1..=64).contains(&x.intra_op_threads) {
             return Err(invalid("executor.intra_op_threads", "must lie in 1..=64"));
         }
@@ -659,6 +684,37 @@ mod tests {
             e.contains("executor.precision") && e.contains("must be auto, f32 or bf16"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn planner_threads_default_to_the_cpus_and_out_of_range_values_name_the_field() {
+        let args = Args {
+            checkpoint: Some("ckpt".into()),
+            ..Args::default()
+        };
+        let cfg = ServerConfig::load(&args).unwrap();
+        let cpus = std::thread::available_parallelism().unwrap().get() as u32;
+        assert_eq!(cfg.executor.planner_threads, cpus.min(MAX_PLANNER_THREADS));
+        let with = |n| Args {
+            planner_threads: Some(n),
+            ..args.clone()
+        };
+        assert_eq!(
+            ServerConfig::load(&with(3))
+                .unwrap()
+                .executor
+                .planner_threads,
+            3
+        );
+        for bad in [0, MAX_PLANNER_THREADS + 1] {
+            let e = ServerConfig::load(&with(bad)).unwrap_err().to_string();
+            assert!(
+                e.contains("executor.planner_threads") && e.contains("must lie in 1..=64"),
+                "{e}"
+            );
+        }
+        let file: ServerConfig = toml::from_str("[executor]\nplanner_threads = 2\n").unwrap();
+        assert_eq!(file.executor.planner_threads, 2);
     }
 
     #[test]

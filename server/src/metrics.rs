@@ -1,5 +1,7 @@
 //! Prometheus metrics. Base units (seconds), low-cardinality labels (never an episode id).
-//! Served as Prometheus text at `GET /metrics` on the metrics port ([`serve_metrics`]).
+//! Served as Prometheus text at `GET /metrics` on the metrics port ([`serve_metrics`]). Where one
+//! planner thread's view matters (its load, its passes, its margin) the series carry `thread`
+//! (its index, `0`..`planner_threads`); everything else is the whole server's.
 //!
 //! | name | type | labels | meaning |
 //! |---|---|---|---|
@@ -17,20 +19,20 @@
 //! | `lmap_budget_slack_seconds` | histogram | | hard deadline minus answer time (negative: late) |
 //! | `lmap_deadline_overruns_total` | counter | `outcome` (`cut`: best-so-far at the hard deadline, `late`: answered after it, `no_decision`: DEADLINE_EXCEEDED) | deadline overruns |
 //! | `lmap_search_fallbacks_total` | counter | | decisions whose tree could not answer before the deadline, answered from the prior's most likely code without search (`SearchStats.prior_fallback`) |
-//! | `lmap_deadline_margin_seconds` | gauge | | current learned safety margin |
+//! | `lmap_deadline_margin_seconds` | gauge | `thread` | current learned safety margin (each thread learns its own) |
 //! | `lmap_model_forward_seconds` | histogram | `model` (`prior`, `vqvae`), `kind` | one merged forward pass |
-//! | `lmap_model_batch_rows` | histogram | `model`, `kind` | rows of a merged forward pass |
+//! | `lmap_model_batch_rows` | histogram | `model`, `kind`, `thread` | rows of a merged forward pass |
 //! | `lmap_model_batch_requests` | histogram | `model`, `kind` | searches merged into one forward pass |
 //! | `lmap_model_errors_total` | counter | `model`, `kind` | failed forward passes |
-//! | `lmap_active_searches` | gauge | | decisions in progress on the planner thread |
+//! | `lmap_active_searches` | gauge | `thread` | decisions in progress on a planner thread |
 //! | `lmap_cancelled_total` | counter | `stage` (`queued`, `search`) | Acts whose caller went away |
 //! | `lmap_panics_total` | counter | `where` (`search`, `model`) | caught panics |
-//! | `lmap_executor_restarts_total` | counter | | planner-loop restarts |
+//! | `lmap_executor_restarts_total` | counter | | planner-loop restarts (of any thread) |
 //! | `lmap_sessions_active` | gauge | | open episodes |
 //! | `lmap_sessions_started_total` | counter | | episodes opened |
 //! | `lmap_sessions_closed_total` | counter | `reason` (`ended`, `expired`, `evicted`) | episodes closed |
 //! | `lmap_build_info` | gauge (1) | `version`, `model_digest` | what is served |
-//! | `lmap_ready` | gauge | | 1 while health is SERVING (planner warm), else 0 |
+//! | `lmap_ready` | gauge | | 1 while health is SERVING (every planner thread warm), else 0 |
 //! | `lmap_sessions_max` | gauge | | the open-episode limit (`--max-sessions`) |
 //! | `lmap_tree_nodes_max` | gauge | | the node limit of all trees (`--global-max-nodes`) |
 //! | `lmap_connections_open` | gauge | | open gRPC connections |

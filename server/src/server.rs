@@ -144,7 +144,7 @@ impl Backend {
         };
         // The checkpoint's tensors are dropped: every planner thread reads the one packed copy.
         let packed = model.into_inference().packed().clone();
-        let factory: EvaluatorFactory = Box::new(move || {
+        let factory: EvaluatorFactory = Arc::new(move |_thread| {
             // A per-thread setting of libtorch, so it is made on the planner thread.
             lmap_models::set_threads(threads);
             // A rebuild after a panic needs no reload: the packed weights are immutable, and a

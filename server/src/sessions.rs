@@ -9,6 +9,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use crate::error::{Gone, ServeError};
+use crate::executor::Placement;
 use crate::metrics as m;
 use lmap_planner::{EpisodeSearch, PlannerConfig};
 
@@ -50,6 +51,8 @@ pub struct Session {
     pub default_budget_ms: u32,
     /// Its planner settings.
     pub settings: PlannerConfig,
+    /// Its planner thread, for as long as the session lives.
+    pub placement: Placement,
     inner: Mutex<Inner>,
     total_nodes: Arc<AtomicI64>,
 }
@@ -189,6 +192,8 @@ pub struct NewSession {
     pub settings: PlannerConfig,
     /// Its search, built from the settings.
     pub search: EpisodeSearch,
+    /// Its planner thread.
+    pub placement: Placement,
 }
 
 impl Sessions {
@@ -249,6 +254,7 @@ impl Sessions {
             seed: n.seed,
             default_budget_ms: n.default_budget_ms,
             settings: n.settings,
+            placement: n.placement,
             inner: Mutex::new(Inner {
                 search: Some(n.search),
                 decisions: 0,

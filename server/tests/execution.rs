@@ -135,6 +135,8 @@ async fn a_client_that_goes_away_frees_its_episode() {
 #[tokio::test]
 async fn a_panic_in_the_model_fails_one_call_and_the_server_recovers() {
     let mut t = start(test_config()).await;
+    // One evaluator per planner thread so far.
+    let built = t.knobs.builds.load(Ordering::Relaxed);
     t.client.start_episode(start_req("p", 1)).await.unwrap();
     t.client.start_episode(start_req("q", 2)).await.unwrap();
     let e = t
@@ -147,7 +149,7 @@ async fn a_panic_in_the_model_fails_one_call_and_the_server_recovers() {
     t.client.act(act_req("p", obs(0.0))).await.unwrap();
     assert_eq!(
         t.knobs.builds.load(Ordering::Relaxed),
-        2,
+        built + 1,
         "the evaluator was rebuilt"
     );
     t.client.act(act_req("q", obs(0.0))).await.unwrap();

@@ -215,18 +215,22 @@ fn executor(max_rows: usize, base: Instant) -> (Vec<(RequestKind, usize)>, Vec<S
     let (open, gate) = mpsc::channel::<()>();
     let factory_log = log.clone();
     let cfg = ExecutorConfig {
+        // One thread's passes.
+        planner_threads: 1,
         max_batch_rows: max_rows as u32,
         warmup: false,
         ..ExecutorConfig::default()
     };
+    let gate = std::sync::Mutex::new(gate);
     let ex = Executor::start(
-        Box::new(move || {
-            let _ = gate.recv();
+        Arc::new(move |_thread| {
+            let _ = gate.lock().unwrap().recv();
             Ok(Box::new(Logged::new(factory_log.clone())) as Box<dyn Evaluator>)
         }),
         SPEC,
         cfg,
     );
+    let on = ex.place();
     let mut replies = Vec::new();
     for j in jobs() {
         let (tx, rx) = tokio::sync::oneshot::channel();
@@ -242,7 +246,7 @@ fn executor(max_rows: usize, base: Instant) -> (Vec<(RequestKind, usize)>, Vec<S
             reply: tx,
             span: tracing::Span::none(),
         };
-        assert!(ex.submit(job).is_ok());
+        assert!(ex.submit(&on, job).is_ok());
         replies.push(rx);
     }
     open.send(()).unwrap();

@@ -86,6 +86,7 @@ fn episode(
     until: std::time::Instant,
 ) -> Tally {
     let slot = Arc::new(Slot::default());
+    let on = ex.place();
     let mut search =
         Some(EpisodeSearch::with_clock(SPEC, config, seed, Box::new(clock.clone())).unwrap());
     let mut tally = Tally::default();
@@ -113,7 +114,7 @@ fn episode(
             reply: tx,
             span: tracing::Span::none(),
         };
-        if ex.submit(job).is_err() {
+        if ex.submit(&on, job).is_err() {
             panic!("the planner queue refused a job");
         }
         match rx.blocking_recv().expect("an answer") {
@@ -156,6 +157,8 @@ fn config_cap(seed: u64) -> u32 {
 /// The planner thread on the timed fake model, with the server's executor defaults.
 fn timed_executor(clock: &ManualClock) -> Arc<Executor> {
     let cfg = ExecutorConfig {
+        // One thread: the fake model advances one clock.
+        planner_threads: 1,
         // No real-time batch wait: the clock is virtual.
         max_wait_us: 0,
         // The warm-up seeds the deadline margin, as in the server.
@@ -164,7 +167,7 @@ fn timed_executor(clock: &ManualClock) -> Arc<Executor> {
     };
     let factory_clock = clock.clone();
     Arc::new(Executor::start_with_clock(
-        Box::new(move || {
+        Arc::new(move |_thread| {
             Ok(Box::new(Timed {
                 inner: WorldEvaluator::new(RandomWorld::new(SPEC, 11)),
                 clock: factory_clock.clone(),

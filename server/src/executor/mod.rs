@@ -1,8 +1,12 @@
-//! The model executor: one dedicated OS thread (the *planner thread*) owns the evaluator (the
-//! tch model, or a fake) and also runs the tree code of every active decision.
+//! The model executor: a pool of dedicated OS threads (the *planner threads*, `planner_threads`
+//! of them). Each owns an evaluator (over the shared packed weights, or a fake) and runs the
+//! tree code of its episodes' decisions; an episode is placed on the thread with the fewest open
+//! episodes when it starts ([`Executor::place`]) and stays there, where its warm tree is, so
+//! that each thread batches its own episodes' forward passes and the threads share nothing but
+//! the weights. What follows is one thread's.
 //!
 //! ```text
-//!  gRPC handlers ──try_send(ActJob)──► bounded channel ──► planner thread
+//!  gRPC handlers ──try_send(ActJob)──► the episode's thread's bounded channel ──► planner thread
 //!       ▲                                                   │ begin_decision, poll each search
 //!       │                                                   │ until it needs the model
 //!       │                                                   │ plan_batches: per request kind,
@@ -11,7 +15,8 @@
 //!       └────────── oneshot reply (decision) ◄──────────────┘ split rows, poll again
 //! ```
 //!
-//! - `thread`: the thread's supervision (build, warm up, rebuild after a panic) and its loop.
+//! - `thread`: a thread's supervision (build, warm up, rebuild after a panic) and its loop; a
+//!   panic or a failed evaluator fails only that thread's jobs.
 //! - [`batching`]: which pending requests go into which forward pass ([`plan_batches`], pure).
 //! - [`margin`]: the learned deadline safety margin.
 //! - `cost`: the learned cost per row of each kind of forward pass.
@@ -37,7 +42,7 @@ pub mod margin;
 mod thread;
 
 use std::sync::mpsc::{self, SyncSender, TrySendError};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use tokio::sync::{oneshot, watch};
@@ -49,8 +54,9 @@ use lmap_planner::{Clock, Decision, EpisodeSearch, Evaluator, ModelSpec, SystemC
 
 pub use batching::{plan_batches, Pass, Pending, Priority, Slice};
 
-/// Builds the evaluator on the planner thread (called again after a panic in the model).
-pub type EvaluatorFactory = Box<dyn FnMut() -> Result<Box<dyn Evaluator>, String> + Send>;
+/// Builds a planner thread's evaluator, on that thread (called again after a panic in its
+/// model); the argument is the thread's index.
+pub type EvaluatorFactory = Arc<dyn Fn(usize) -> Result<Box<dyn Evaluator>, String> + Send + Sync>;
 
 /// One Act for the planner thread.
 pub struct ActJob {
@@ -99,7 +105,7 @@ pub struct ActOutcome {
     pub hard_cut: bool,
 }
 
-/// State of the planner thread.
+/// State of a planner thread, or of the pool ([`Executor::state`]).
 #[derive(Debug, Clone, PartialEq)]
 pub enum ExecState {
     /// Building the evaluator or warming up.
@@ -115,20 +121,96 @@ enum Msg {
     Shutdown,
 }
 
-/// Handle to the planner thread. Dropping it stops the thread after the queued jobs.
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Every planner thread's state and the pool's, which health reports: Ready once every thread
+/// is, Failed as soon as one is (its episodes could not be served).
+struct States {
+    each: Mutex<Vec<ExecState>>,
+    all: watch::Sender<ExecState>,
+}
+
+impl States {
+    fn new(threads: usize) -> (Arc<States>, watch::Receiver<ExecState>) {
+        let (all, rx) = watch::channel(ExecState::Starting);
+        let each = Mutex::new(vec![ExecState::Starting; threads]);
+        (Arc::new(States { each, all }), rx)
+    }
+
+    fn set(&self, thread: usize, state: ExecState) {
+        let mut each = lock(&self.each);
+        each[thread] = state;
+        let n = each.len();
+        let failed = each.iter().enumerate().find_map(|(i, s)| match s {
+            ExecState::Failed(why) if n > 1 => Some(format!("planner thread {i}: {why}")),
+            ExecState::Failed(why) => Some(why.clone()),
+            _ => None,
+        });
+        self.all.send_replace(match failed {
+            Some(why) => ExecState::Failed(why),
+            None if each.iter().all(|s| *s == ExecState::Ready) => ExecState::Ready,
+            None => ExecState::Starting,
+        });
+    }
+
+    fn failed(&self, thread: usize) -> bool {
+        matches!(lock(&self.each)[thread], ExecState::Failed(_))
+    }
+}
+
+/// One planner thread's way to report its state.
+pub(super) struct Reporter {
+    states: Arc<States>,
+    thread: usize,
+}
+
+impl Reporter {
+    fn send(&self, state: ExecState) {
+        self.states.set(self.thread, state);
+    }
+}
+
+/// An episode's planner thread, held by its session: its Acts go there, where its warm tree
+/// is. It counts as one of that thread's open episodes until it is dropped.
+#[derive(Debug)]
+pub struct Placement {
+    thread: usize,
+    placed: Arc<Mutex<Vec<usize>>>,
+}
+
+impl Placement {
+    /// The thread's index.
+    pub fn thread(&self) -> usize {
+        self.thread
+    }
+}
+
+impl Drop for Placement {
+    fn drop(&mut self) {
+        lock(&self.placed)[self.thread] -= 1;
+    }
+}
+
+/// Handle to the planner threads. Dropping it stops them after their queued jobs.
 pub struct Executor {
-    tx: SyncSender<Msg>,
+    /// Each thread's queue.
+    queues: Vec<SyncSender<Msg>>,
+    states: Arc<States>,
     state: watch::Receiver<ExecState>,
-    thread: Mutex<Option<std::thread::JoinHandle<()>>>,
+    /// Open episodes placed on each thread.
+    placed: Arc<Mutex<Vec<usize>>>,
+    threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
 }
 
 impl Executor {
-    /// Starts the planner thread.
+    /// Starts the planner threads.
     pub fn start(factory: EvaluatorFactory, spec: ModelSpec, cfg: ExecutorConfig) -> Executor {
         Self::start_with_clock(factory, spec, cfg, Arc::new(SystemClock))
     }
 
-    /// As [`Executor::start`], the thread reading deadlines and pass times from `clock` (tests
+    /// As [`Executor::start`], the threads reading deadlines and pass times from `clock` (tests
     /// give a [`lmap_planner::ManualClock`] that their fake model advances).
     pub fn start_with_clock(
         factory: EvaluatorFactory,
@@ -136,19 +218,35 @@ impl Executor {
         cfg: ExecutorConfig,
         clock: Arc<dyn Clock>,
     ) -> Executor {
-        let (tx, rx) = mpsc::sync_channel(cfg.queue_capacity.max(1) as usize);
-        let (state_tx, state) = watch::channel(ExecState::Starting);
-        let thread = std::thread::Builder::new()
-            .name("lmap-planner".into())
-            .spawn(move || thread::thread_main(factory, spec, cfg, rx, state_tx, clock))
-            .ok();
-        if thread.is_none() {
-            tracing::error!("could not spawn the planner thread");
+        let n = cfg.planner_threads.max(1) as usize;
+        let (states, state) = States::new(n);
+        let mut queues = Vec::with_capacity(n);
+        let mut threads = Vec::with_capacity(n);
+        for i in 0..n {
+            let (tx, rx) = mpsc::sync_channel(cfg.queue_capacity.max(1) as usize);
+            queues.push(tx);
+            let (factory, cfg, clock) = (factory.clone(), cfg.clone(), clock.clone());
+            let state = Reporter {
+                states: states.clone(),
+                thread: i,
+            };
+            let spawned = std::thread::Builder::new()
+                .name(format!("lmap-planner-{i}"))
+                .spawn(move || thread::thread_main(i, factory, spec, cfg, rx, state, clock));
+            match spawned {
+                Ok(h) => threads.push(h),
+                Err(e) => {
+                    tracing::error!(thread = i, error = %e, "could not spawn a planner thread");
+                    states.set(i, ExecState::Failed(format!("could not spawn: {e}")));
+                }
+            }
         }
         Executor {
-            tx,
+            queues,
+            states,
             state,
-            thread: Mutex::new(thread),
+            placed: Arc::new(Mutex::new(vec![0; n])),
+            threads: Mutex::new(threads),
         }
     }
 
@@ -156,17 +254,38 @@ impl Executor {
     /// The fuzz targets ([`crate::service::fuzzing`]) run the handlers' validation on it.
     pub(crate) fn stopped() -> Executor {
         let (tx, _) = mpsc::sync_channel(1);
-        let (_, state) = watch::channel(ExecState::Failed("no planner thread".into()));
+        let (states, state) = States::new(1);
+        states.set(0, ExecState::Failed("no planner thread".into()));
         Executor {
-            tx,
+            queues: vec![tx],
+            states,
             state,
-            thread: Mutex::new(None),
+            placed: Arc::new(Mutex::new(vec![0])),
+            threads: Mutex::new(Vec::new()),
         }
     }
 
-    /// Queues an Act. On a full queue the job is handed back with RESOURCE_EXHAUSTED.
-    pub fn submit(&self, job: ActJob) -> Result<(), (Box<ActJob>, ServeError)> {
-        match self.tx.try_send(Msg::Act(Box::new(job))) {
+    /// Places a new episode on the thread with the fewest open episodes (the first of equals),
+    /// passing over threads whose evaluator could not be built while another one can serve.
+    pub fn place(&self) -> Placement {
+        let mut placed = lock(&self.placed);
+        let usable = |i: &usize| !self.states.failed(*i);
+        let all = 0..placed.len();
+        let thread = match all.clone().filter(usable).min_by_key(|&i| placed[i]) {
+            Some(i) => i,
+            None => all.min_by_key(|&i| placed[i]).unwrap_or(0),
+        };
+        placed[thread] += 1;
+        Placement {
+            thread,
+            placed: self.placed.clone(),
+        }
+    }
+
+    /// Queues an Act on the episode's thread. On a full queue the job is handed back with
+    /// RESOURCE_EXHAUSTED.
+    pub fn submit(&self, on: &Placement, job: ActJob) -> Result<(), (Box<ActJob>, ServeError)> {
+        match self.queues[on.thread].try_send(Msg::Act(Box::new(job))) {
             Ok(()) => Ok(()),
             Err(TrySendError::Full(Msg::Act(j))) => Err((
                 j,
@@ -184,16 +303,23 @@ impl Executor {
         }
     }
 
-    /// The thread's state (Starting until warm-up is done).
+    /// The pool's state: Starting until every thread is warm, Failed once one failed.
     pub fn state(&self) -> watch::Receiver<ExecState> {
         self.state.clone()
     }
 
-    /// Stops the thread after the jobs already queued, and joins it.
+    /// Planner threads.
+    pub fn threads(&self) -> usize {
+        self.queues.len()
+    }
+
+    /// Stops the threads after the jobs already queued, and joins them.
     pub fn shutdown(&self) {
-        let _ = self.tx.send(Msg::Shutdown);
-        let handle = self.thread.lock().ok().and_then(|mut g| g.take());
-        if let Some(h) = handle {
+        for q in &self.queues {
+            let _ = q.send(Msg::Shutdown);
+        }
+        let handles = std::mem::take(&mut *lock(&self.threads));
+        for h in handles {
             let _ = h.join();
         }
     }
@@ -201,6 +327,25 @@ impl Executor {
 
 impl Drop for Executor {
     fn drop(&mut self) {
-        let _ = self.tx.try_send(Msg::Shutdown);
+        for q in &self.queues {
+            let _ = q.try_send(Msg::Shutdown);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_pool_is_ready_once_every_thread_is_and_failed_once_one_is() {
+        let (states, rx) = States::new(2);
+        states.set(0, ExecState::Ready);
+        assert_eq!(*rx.borrow(), ExecState::Starting);
+        states.set(1, ExecState::Ready);
+        assert_eq!(*rx.borrow(), ExecState::Ready);
+        states.set(1, ExecState::Failed("no model".into()));
+        let failed = ExecState::Failed("planner thread 1: no model".into());
+        assert_eq!(*rx.borrow(), failed);
     }
 }

@@ -1,5 +1,6 @@
-//! The planner thread: its supervision (build the evaluator, warm up, run the loop, rebuild
-//! after a panic) and the loop itself.
+//! A planner thread: its supervision (build the evaluator, warm up, run the loop, rebuild
+//! after a panic) and the loop itself. Each thread of the pool runs its own, over its own
+//! episodes; the metrics where a thread's view matters carry its index as `thread`.
 //!
 //! Each loop: take new jobs (waiting at most `max_wait_us` for more while the fullest kind
 //! has fewer than `max_batch_rows` rows and an episode seen within the last second has no
@@ -23,8 +24,6 @@ use std::sync::mpsc::{self, RecvTimeoutError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use tokio::sync::watch;
-
 use lmap_planner::{
     Clock, Decision, Evaluator, ModelRequest, ModelResponse, ModelSpec, RequestKind,
 };
@@ -33,27 +32,29 @@ use super::batching::{fullest_kind_rows, plan_batches, Pending};
 use super::cost::RowCosts;
 use super::job::{panic_message, Held, Step};
 use super::margin::MarginLearner;
-use super::{ActJob, EvaluatorFactory, ExecState, Msg};
+use super::{ActJob, EvaluatorFactory, ExecState, Msg, Reporter};
 use crate::config::ExecutorConfig;
 use crate::error::ServeError;
 use crate::metrics as m;
 
-/// The body of the planner thread.
+/// The body of planner thread number `thread`.
 pub(super) fn thread_main(
-    mut factory: EvaluatorFactory,
+    thread: usize,
+    factory: EvaluatorFactory,
     spec: ModelSpec,
     cfg: ExecutorConfig,
     rx: mpsc::Receiver<Msg>,
-    state: watch::Sender<ExecState>,
+    state: Reporter,
     clock: Arc<dyn Clock>,
 ) {
     let mut first = true;
-    let mut margins = MarginLearner::new(cfg.min_margin_ms);
+    let label = thread.to_string();
+    let mut margins = MarginLearner::new(cfg.min_margin_ms, label.clone());
     // A warm-up round (every kind at the largest batch) is what a full loop costs: the first
     // estimate of the loop time, before a loop has been timed.
     let mut warm_round = None;
     loop {
-        let built = catch_unwind(AssertUnwindSafe(&mut factory));
+        let built = catch_unwind(AssertUnwindSafe(|| factory(thread)));
         let mut evaluator = match built {
             Ok(Ok(e)) => e,
             Ok(Err(e)) => return fail_all(&rx, &state, e),
@@ -72,7 +73,7 @@ pub(super) fn thread_main(
                     Err(e) => return fail_all(&rx, &state, format!("warm-up failed: {e}")),
                 }
             }
-            let _ = state.send(ExecState::Ready);
+            state.send(ExecState::Ready);
             first = false;
         }
         let mut lp = Loop {
@@ -85,6 +86,7 @@ pub(super) fn thread_main(
             recent: HashMap::new(),
             costs: RowCosts::default(),
             loop_secs: warm_round,
+            thread: label.clone(),
         };
         match catch_unwind(AssertUnwindSafe(|| lp.run(&rx, evaluator.as_mut()))) {
             Ok(true) => return,
@@ -101,9 +103,9 @@ pub(super) fn thread_main(
 }
 
 /// Answers every queued and future job UNAVAILABLE (the evaluator could not be built).
-fn fail_all(rx: &mpsc::Receiver<Msg>, state: &watch::Sender<ExecState>, why: String) {
+fn fail_all(rx: &mpsc::Receiver<Msg>, state: &Reporter, why: String) {
     tracing::error!(error = %why, "planner thread failed");
-    let _ = state.send(ExecState::Failed(why.clone()));
+    state.send(ExecState::Failed(why.clone()));
     while let Ok(msg) = rx.recv() {
         match msg {
             Msg::Act(job) => {
@@ -208,6 +210,8 @@ struct Loop<'a> {
     /// Running mean of one loop's passes, seconds (from the warm-up's full round until a loop
     /// is timed; None without a warm-up before the first).
     loop_secs: Option<f64>,
+    /// The `thread` label of this thread's metrics.
+    thread: String,
 }
 
 /// Weight of the newest loop in [`Loop::loop_secs`].
@@ -278,7 +282,8 @@ impl Loop<'_> {
                     }
                 }
             }
-            metrics::gauge!(m::ACTIVE_SEARCHES).set(self.active.len() as f64);
+            metrics::gauge!(m::ACTIVE_SEARCHES, "thread" => self.thread.clone())
+                .set(self.active.len() as f64);
             self.sweep();
             if !self.active.is_empty() {
                 let t = self.clock.now();
@@ -641,7 +646,9 @@ impl Loop<'_> {
         self.costs.record(kind, secs, total);
         let (model, kl) = (model_label(kind), kind_label(kind));
         metrics::histogram!(m::FORWARD_SECONDS, "model" => model, "kind" => kl).record(secs);
-        metrics::histogram!(m::BATCH_ROWS, "model" => model, "kind" => kl).record(total as f64);
+        let thread = self.thread.clone();
+        metrics::histogram!(m::BATCH_ROWS, "model" => model, "kind" => kl, "thread" => thread)
+            .record(total as f64);
         metrics::histogram!(m::BATCH_REQUESTS, "model" => model, "kind" => kl)
             .record(parts.len() as f64);
         tracing::trace!(

@@ -201,6 +201,7 @@ impl Core {
             default_budget_ms: budget,
             settings,
             search,
+            placement: self.executor.place(),
         })?;
         tracing::Span::current().record("episode_id", s.id.as_str());
         Ok(proto::StartEpisodeResponse {
@@ -325,7 +326,7 @@ impl Core {
             reply: tx,
             span: span.clone(),
         };
-        if let Err((job, e)) = self.executor.submit(job) {
+        if let Err((job, e)) = self.executor.submit(&session.placement, job) {
             session.restore(job.search);
             return Err(e);
         }

@@ -35,6 +35,8 @@ pub struct Knobs {
     pub delay_us: AtomicU64,
     /// Forward passes run.
     pub forwards: AtomicU64,
+    /// Forward passes run by each of the first four planner threads.
+    pub forwards_on: [AtomicU64; 4],
     /// Evaluators built (1 + rebuilds).
     pub builds: AtomicU64,
     /// While set, building the evaluator waits: the planner thread has not started, and Acts
@@ -45,6 +47,8 @@ pub struct Knobs {
 struct Fake {
     inner: WorldEvaluator<RandomWorld>,
     knobs: Arc<Knobs>,
+    /// Its planner thread.
+    thread: usize,
 }
 
 impl Evaluator for Fake {
@@ -53,6 +57,9 @@ impl Evaluator for Fake {
     }
     fn evaluate(&mut self, r: &ModelRequest) -> Result<ModelResponse, EvalError> {
         self.knobs.forwards.fetch_add(1, Ordering::Relaxed);
+        if let Some(n) = self.knobs.forwards_on.get(self.thread) {
+            n.fetch_add(1, Ordering::Relaxed);
+        }
         if r.states().contains(&PANIC_VALUE) {
             panic!("fake model: panic trigger in the request");
         }
@@ -76,7 +83,7 @@ pub fn fake_backend(knobs: Arc<Knobs>) -> Backend {
             precision_reason: "fake: configured".into(),
         },
         normalizer: None,
-        factory: Box::new(move || {
+        factory: Arc::new(move |thread| {
             while knobs.hold.load(Ordering::SeqCst) {
                 std::thread::sleep(Duration::from_millis(1));
             }
@@ -84,6 +91,7 @@ pub fn fake_backend(knobs: Arc<Knobs>) -> Backend {
             Ok(Box::new(Fake {
                 inner: WorldEvaluator::new(RandomWorld::new(SPEC, 11)),
                 knobs: knobs.clone(),
+                thread,
             }) as Box<dyn Evaluator>)
         }),
     }
@@ -96,6 +104,8 @@ pub fn test_config() -> ServerConfig {
         ..ServerConfig::default()
     };
     c.executor.max_batch_rows = 64;
+    // A pool of two whatever the machine: the tests run the pool, not one thread.
+    c.executor.planner_threads = 2;
     c.executor.warmup = true;
     c.planner.iterations = 20;
     c.limits.default_budget_ms = 2000;
