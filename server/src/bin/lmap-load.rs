@@ -58,6 +58,9 @@ struct Args {
     /// The heavy episodes' budget, milliseconds.
     #[arg(long, default_value_t = 10_000)]
     heavy_budget_ms: u32,
+    /// Planner threads of the server [default: the server's, one per CPU].
+    #[arg(long)]
+    planner_threads: Option<u32>,
 }
 
 /// What one episode's task asks for.
@@ -257,6 +260,9 @@ async fn main() -> anyhow::Result<()> {
             listen: "127.0.0.1:0".parse()?,
             ..ServerConfig::default()
         };
+        if let Some(n) = args.planner_threads {
+            cfg.executor.planner_threads = n;
+        }
         cfg.executor.max_batch_rows = if batching { args.max_batch_rows } else { 0 };
         cfg.executor.max_wait_us = if batching { args.max_wait_us } else { 0 };
         cfg.limits.max_budget_ms = cfg
@@ -282,8 +288,11 @@ async fn main() -> anyhow::Result<()> {
         }
         running.stop().await?;
     }
+    let threads = args
+        .planner_threads
+        .unwrap_or_else(lmap_server::config::default_planner_threads);
     println!(
-        "budget {} ms, iteration cap {}, {} s per cell, max_batch_rows {} (on) / 0 (off), max_wait {} us",
+        "budget {} ms, iteration cap {}, {} s per cell, max_batch_rows {} (on) / 0 (off), max_wait {} us, {threads} planner threads",
         args.budget_ms, args.iterations, args.seconds, args.max_batch_rows, args.max_wait_us
     );
     if args.heavy > 0 {
