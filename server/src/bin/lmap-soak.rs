@@ -1019,6 +1019,8 @@ struct EndState {
     tree_nodes_after: f64,
     server_decisions_delta: f64,
     client_decisions: u64,
+    /// Decisions answered from the prior, their tree too late (`lmap_search_fallbacks_total`).
+    server_fallbacks_delta: f64,
     server_exit: Option<String>,
 }
 
@@ -1200,12 +1202,14 @@ fn markdown(r: &Report) -> String {
     let _ = writeln!(
         s,
         "\n## End state\n\nopen sessions {} before, {} after; tree nodes after {}; \
-         lmap_decisions_total delta {} against {} decisions the client received; server exit: {}",
+         lmap_decisions_total delta {} against {} decisions the client received, {} of them \
+         answered from the prior (lmap_search_fallbacks_total); server exit: {}",
         e.sessions_active_before,
         e.sessions_active_after,
         e.tree_nodes_after,
         e.server_decisions_delta,
         e.client_decisions,
+        e.server_fallbacks_delta,
         e.server_exit
             .as_deref()
             .unwrap_or("(attached; not stopped)")
@@ -1550,6 +1554,8 @@ async fn soak(args: Args) -> anyhow::Result<Report> {
         server_decisions_delta: metric_sum(&page1, "lmap_decisions_total")
             - metric_sum(&page0, "lmap_decisions_total"),
         client_decisions: tally.decisions,
+        server_fallbacks_delta: metric_sum(&page1, "lmap_search_fallbacks_total")
+            - metric_sum(&page0, "lmap_search_fallbacks_total"),
         server_exit: server_exit.clone(),
     };
     let good_error_total: u64 = good_errors.iter().map(|e| e.count).sum();

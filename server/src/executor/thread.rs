@@ -87,6 +87,7 @@ pub(super) fn thread_main(
             costs: RowCosts::default(),
             loop_secs: warm_round,
             thread: label.clone(),
+            recent_loops: Default::default(),
         };
         match catch_unwind(AssertUnwindSafe(|| lp.run(&rx, evaluator.as_mut()))) {
             Ok(true) => return,
@@ -212,7 +213,13 @@ struct Loop<'a> {
     loop_secs: Option<f64>,
     /// The `thread` label of this thread's metrics.
     thread: String,
+    /// The last [`LOOP_WINDOW`] loops' times, seconds: a fallback must come before the slow
+    /// loops too, so it is judged at their 90th percentile.
+    recent_loops: std::collections::VecDeque<f64>,
 }
+
+/// Loops in [`Loop::recent_loops`].
+const LOOP_WINDOW: usize = 64;
 
 /// Weight of the newest loop in [`Loop::loop_secs`].
 const LOOP_ALPHA: f64 = 0.1;
@@ -293,6 +300,10 @@ impl Loop<'_> {
                     None => secs,
                     Some(m) => m + LOOP_ALPHA * (secs - m),
                 });
+                if self.recent_loops.len() == LOOP_WINDOW {
+                    self.recent_loops.pop_front();
+                }
+                self.recent_loops.push_back(secs);
             }
             if self.rebuild {
                 return false;
@@ -427,14 +438,16 @@ impl Loop<'_> {
     /// loop time. The decision would be the same at the deadline; now, it is on time and its
     /// rows go to searches that can still use them. A search without an answer yet whose root
     /// would not be expanded a loop before its deadline (its pending request, then one loop per
-    /// call left) falls back to the prior's answer, two one-row calls, instead of answering
+    /// call left, counted at the recent loops' 90th percentile) falls back to the prior's answer, two one-row calls, instead of answering
     /// DEADLINE_EXCEEDED at the deadline. Nothing is judged without a loop time (timed, or the
     /// warm-up's round).
     fn answer_the_unreachable(&mut self, now: Instant) {
         let Some(loop_secs) = self.loop_secs else {
             return;
         };
+        let slow_secs = self.slow_loop_secs().max(loop_secs);
         let loops = |n: usize| Duration::from_secs_f64((n as f64 * loop_secs).min(1e6));
+        let slow_loops = |n: usize| Duration::from_secs_f64((n as f64 * slow_secs).min(1e6));
         let (ids, wants) = self.pending();
         let max_rows = self.cfg.max_batch_rows as usize;
         let mut order: Vec<usize> = (0..wants.len()).collect();
@@ -462,8 +475,10 @@ impl Loop<'_> {
                     continue;
                 }
             } else if search.can_fall_back() {
-                let answer = finish + loops(search.requests_to_answer().saturating_sub(1));
-                if answer + loops(1) > p.deadline {
+                // Judged at slow loops: falling back late is an error, early only a shallower
+                // answer.
+                let answer = now + slow_loops(n + search.requests_to_answer().saturating_sub(1));
+                if answer + slow_loops(1) > p.deadline {
                     fall_back.push(ids[k]); // so do these
                     continue;
                 }
@@ -495,6 +510,16 @@ impl Loop<'_> {
                 Err(e) => h.fail(e),
             }
         }
+    }
+
+    /// The 90th percentile of the recent loops' times, seconds (0 before the first).
+    fn slow_loop_secs(&self) -> f64 {
+        let mut v: Vec<f64> = self.recent_loops.iter().copied().collect();
+        if v.is_empty() {
+            return 0.0;
+        }
+        v.sort_by(f64::total_cmp);
+        v[(v.len() * 9 / 10).min(v.len() - 1)]
     }
 
     fn done(&mut self, mut h: Held, d: Decision, cut: Cut) {
