@@ -1,5 +1,5 @@
 # The two commands of the README: `make demo` and `make test`. Everything else is a helper.
-.PHONY: setup setup-train demo test lint rust-test py-test bench
+.PHONY: setup setup-train setup-test demo test lint rust-test py-test bench
 
 PY := .venv/bin/python
 
@@ -10,13 +10,18 @@ setup:
 setup-train:
 	bash scripts/setup.sh --train
 
+setup-test:
+	bash scripts/setup.sh --test
+
 # Starts the server with the shipped default model, runs a few stochastic-Hopper episodes from the
 # Python client, prints score and latency, and stops the server.
 demo: setup
 	cargo build --release -p lmap-server --bin lmap-server
 	$(PY) scripts/demo.py
 
-test: setup lint rust-test py-test
+# The tests install everything they exercise (torch, stable-baselines3 and Ray included): CI skips
+# nothing that this machine kind can run.
+test: setup-test lint rust-test py-test
 
 lint:
 	cargo fmt --all -- --check

@@ -5,15 +5,17 @@
 #     binaries through an rpath, so nothing needs exporting);
 #   - the Python virtual environment .venv with client-py and its dev tools.
 # A second run checks and does nothing (seconds). `--train` also installs the behaviour-policy
-# training extra (torch and stable-baselines3, about 3 GB).
+# training extra (torch and stable-baselines3, about 3 GB); `--test` installs everything the test
+# suite exercises (the training extra and Ray), so that CI skips none of it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-want_train=0
+want_train=0 want_ray=0
 for arg in "$@"; do
   case "$arg" in
     --train) want_train=1 ;;
-    *) echo "setup: unknown argument $arg (known: --train)" >&2; exit 2 ;;
+    --test) want_train=1 want_ray=1 ;;
+    *) echo "setup: unknown argument $arg (known: --train, --test)" >&2; exit 2 ;;
   esac
 done
 
@@ -41,7 +43,7 @@ if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
   .venv/bin/python -m pip install -q --upgrade pip
 fi
-extras="dev"; [ "$want_train" -eq 1 ] && extras="dev,train"
+extras="dev"; [ "$want_train" -eq 1 ] && extras="$extras,train"; [ "$want_ray" -eq 1 ] && extras="$extras,ray"
 stamp=.venv/.lmap-client-stamp
 want_stamp="$(sha256sum client-py/pyproject.toml | cut -d' ' -f1) $extras"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want_stamp" ]; then

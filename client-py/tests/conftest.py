@@ -1,8 +1,9 @@
-"""Shared helpers: tiny random numpy SAC actors and fake train-sac run directories."""
+"""Shared helpers: tiny random numpy SAC actors and fake train-sac run directories; and the CI rule on skips."""
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,25 @@ import pytest
 
 import lmap_client.envs  # noqa: F401  (registers the lmap/ environments)
 from lmap_client.policy import ActorPolicy
+
+# A test that cannot run on some machine kind says so in its skip reason; CI fails on any other skip.
+MACHINE_KIND_SKIP = "cannot run on this machine kind"
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Under CI (``CI=true``), a skip fails the run unless its reason says why the test cannot run on this
+    machine kind: setup installs everything the suite exercises, so any other skip is a path CI stopped
+    testing. (A session-wide hook: it sees the skips of every test directory in the run.)"""
+    if os.environ.get("CI", "").lower() not in ("1", "true"):
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    skipped = reporter.stats.get("skipped", []) if reporter else []
+    unexplained = [r for r in skipped if MACHINE_KIND_SKIP not in str(r.longrepr)]
+    for r in unexplained:
+        where, line, reason = r.longrepr if isinstance(r.longrepr, tuple) else (r.nodeid, "", str(r.longrepr))
+        reporter.write_line(f"CI: {where}:{line}: {reason}: only '{MACHINE_KIND_SKIP}' may skip in CI")
+    if unexplained:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
 def tiny_actor(obs_dim: int, act_dim: int, seed: int = 0, hidden: int = 16, meta: dict | None = None) -> ActorPolicy:
