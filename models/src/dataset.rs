@@ -138,7 +138,19 @@ impl RawDataset {
             let fail = |why: String| Err(ModelError::Dataset(format!("{key}: {why}")));
             // Numbers (and h5py's bool enum for flags) only: a float or integer type of any
             // other size (e.g. a 4 GB "float") sizes libhdf5's conversion buffer.
-            let kind = ds.dtype().and_then(|t| t.to_descriptor());
+            // The size first: the hdf5 crate's `to_descriptor` copies each enum member's value
+            // (the enum's size in bytes) into a u64, so a corrupt enum wider than 8 bytes
+            // overwrites its stack (a segmentation fault in H5Tget_member_value).
+            let dtype = ds
+                .dtype()
+                .map_err(|e| ModelError::Dataset(format!("{key}: an unreadable datatype ({e})")))?;
+            if dtype.size() > 8 {
+                return fail(format!(
+                    "a datatype of {}-byte values is not a number",
+                    dtype.size()
+                ));
+            }
+            let kind = dtype.to_descriptor();
             let element = match kind {
                 Ok(TypeDescriptor::Integer(s) | TypeDescriptor::Unsigned(s)) => s as u64,
                 Ok(TypeDescriptor::Float(s)) => s as u64,

@@ -275,5 +275,8 @@ fn an_hdf5_float_type_of_absurd_size_is_refused_before_reading() {
         &[0x11, 0x20, 0x3f, 0x00, 0xff, 0xff, 0xff, 0xff],
     );
     let e = read_err(&path);
-    assert!(e.contains("observations: an unreadable datatype"), "{e}");
+    assert!(
+        e.contains("observations: a datatype of 4294967295-byte values"),
+        "{e}"
+    );
 }
