@@ -57,6 +57,18 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Internal: the child of [`check_dataset_in_child`]; reads a dataset file as `vqvae` or
+    /// `prior` would, prints the error on stdout and exits 1 when it is refused.
+    #[command(hide = true)]
+    CheckDataset {
+        path: PathBuf,
+        /// The environment (`vqvae --env`); without it and --every, the file's metadata/env_id.
+        #[arg(long)]
+        env: Option<String>,
+        /// The reader's synthesize_timeouts_every (the environment's max_path_length).
+        #[arg(long)]
+        every: Option<usize>,
+    },
 }
 
 #[derive(Args)]
@@ -173,6 +185,78 @@ fn metadata_env_id(path: &Path) -> Option<String> {
         .map(|s| s.as_str().to_string())
 }
 
+/// Reads the dataset file `path` in a child process (this binary's hidden `check-dataset`)
+/// before this process lets libhdf5 touch it: a corrupt file can make libhdf5 itself fault
+/// (docs/fuzzing.md, crash 6: a corrupt symbol table or local heap segfaults `H5Dopen2`), and no
+/// check through the hdf5 crate can come first. The child does exactly the libhdf5 reads of
+/// `vqvae` and `prior` (`metadata_env_id`, `RawDataset::read_hdf5`); a refused file's error is
+/// reported as the in-process read would report it, a signal death as a corrupt file.
+fn check_dataset_in_child(path: &Path, env: Option<&str>, every: Option<usize>) -> Result<()> {
+    use std::os::unix::process::ExitStatusExt;
+    let exe = std::env::current_exe().context("locating lmap-train to check the dataset")?;
+    let mut cmd = std::process::Command::new(exe);
+    cmd.arg("check-dataset").arg(path);
+    if let Some(env) = env {
+        cmd.arg("--env").arg(env);
+    }
+    if let Some(n) = every {
+        cmd.arg("--every").arg(n.to_string());
+    }
+    let out = cmd
+        .stdin(std::process::Stdio::null())
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .context("starting lmap-train to check the dataset")?;
+    let status = out.status;
+    if status.success() {
+        return Ok(());
+    }
+    if let Some(sig) = status.signal() {
+        bail!(
+            "{}: libhdf5 crashed reading it (signal {sig}); the file is corrupt",
+            path.display()
+        );
+    }
+    let message = String::from_utf8_lossy(&out.stdout).trim().to_string();
+    match status.code() {
+        Some(1) if !message.is_empty() => bail!("{message}"),
+        _ => bail!(
+            "{}: checking the dataset failed ({status}){}",
+            path.display(),
+            if message.is_empty() {
+                String::new()
+            } else {
+                format!(": {message}")
+            }
+        ),
+    }
+}
+
+/// The child's side of [`check_dataset_in_child`].
+fn check_dataset(path: &Path, env: Option<String>, every: Option<usize>) -> ! {
+    let result = (|| -> Result<()> {
+        let meta = metadata_env_id(path);
+        let every = match every {
+            Some(n) => n,
+            // What `vqvae` resolves; a file it cannot resolve an environment for is refused
+            // before it reads the arrays, with its own message.
+            None => match env.or(meta).and_then(|id| EnvConfig::for_env(&id).ok()) {
+                Some(env) => env.max_path_length,
+                None => return Ok(()),
+            },
+        };
+        RawDataset::read_hdf5(path, every)?;
+        Ok(())
+    })();
+    match result {
+        Ok(()) => std::process::exit(0),
+        Err(e) => {
+            println!("{e:#}");
+            std::process::exit(1)
+        }
+    }
+}
+
 fn load_tokens(path: &Path, env: &EnvConfig) -> Result<(TokenDataset, String)> {
     let raw = RawDataset::read_hdf5(path, env.max_path_length)?;
     let tokens = TokenDataset::new(&raw, env)?;
@@ -208,7 +292,9 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     lmap_models::set_threads(cli.threads);
     match cli.command {
+        Command::CheckDataset { path, env, every } => check_dataset(&path, env, every),
         Command::Vqvae(a) => {
+            check_dataset_in_child(&a.data, a.env.as_deref(), None)?;
             let env_id = match a.env.clone().or_else(|| metadata_env_id(&a.data)) {
                 Some(id) => id,
                 None => bail!(
@@ -258,6 +344,7 @@ fn main() -> Result<()> {
         }
         Command::Prior(a) => {
             let manifest = read_manifest(&a.ckpt)?;
+            check_dataset_in_child(&a.data, None, Some(manifest.env.max_path_length))?;
             let (tokens, digest) = load_tokens(&a.data, &manifest.env)?;
             if let Some(v) = &manifest.vqvae {
                 if v.dataset_digest != digest {
