@@ -78,6 +78,8 @@ struct Cell {
     secs: f64,
     lat: Vec<f64>,
     cut: usize,
+    /// Decisions answered from the prior (`SearchStats.prior_fallback`).
+    fallbacks: usize,
     over: usize,
     errors: usize,
     rows_per_pass: f64,
@@ -166,6 +168,7 @@ async fn run_episodes(
                         local.iterations += st.iterations as u64;
                         local.lat.push(dt);
                         local.cut += st.budget_cut as usize;
+                        local.fallbacks += st.prior_fallback as usize;
                         local.over += (dt > load.budget_ms as f64 / 1e3) as usize;
                     }
                     Err(e) => {
@@ -180,6 +183,7 @@ async fn run_episodes(
             o.iterations += local.iterations;
             o.lat.extend(local.lat);
             o.cut += local.cut;
+            o.fallbacks += local.fallbacks;
             o.over += local.over;
             o.errors += local.errors;
             for (k, v) in local.codes {
@@ -301,12 +305,12 @@ async fn main() -> anyhow::Result<()> {
             args.heavy, args.heavy_budget_ms
         );
     }
-    println!("| batching | episodes | decisions/s | iterations/s | p50 ms | p99 ms | rows/pass | searches/pass | budget-cut | overrun | server overrun | errors |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| batching | episodes | decisions/s | iterations/s | p50 ms | p99 ms | rows/pass | searches/pass | budget-cut | prior fallback | overrun | server overrun | errors |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (b, n, c) in &results {
         let dn = c.decisions.max(1) as f64;
         println!(
-            "| {} | {} | {:.1} | {:.0} | {:.2} | {:.2} | {:.1} | {:.2} | {:.1}% | {:.2}% | {:.2}% | {}{} |",
+            "| {} | {} | {:.1} | {:.0} | {:.2} | {:.2} | {:.1} | {:.2} | {:.1}% | {:.1}% | {:.2}% | {:.2}% | {}{} |",
             if *b { "on" } else { "off" },
             n,
             c.decisions as f64 / c.secs,
@@ -316,6 +320,7 @@ async fn main() -> anyhow::Result<()> {
             c.rows_per_pass,
             c.searches_per_pass,
             100.0 * c.cut as f64 / dn,
+            100.0 * c.fallbacks as f64 / dn,
             100.0 * c.over as f64 / dn,
             100.0 * c.server_over / (dn + c.errors as f64),
             c.errors,
