@@ -146,12 +146,8 @@ fn warmup(
     let t0 = Instant::now();
     let mut round = Duration::ZERO;
     for b in buckets(max) {
-        // Distinct rows: the engine evaluates each distinct row once, so rows of zeros would
-        // time a pass of one row and seed the margin and the loop time far too low.
-        let states: Vec<f32> = (0..b * spec.obs_dim)
-            .map(|i| (i as f32 * 0.37).sin())
-            .collect();
-        let codes: Vec<u32> = (0..b).map(|i| (i % spec.codebook_size) as u32).collect();
+        let states = vec![0.0f32; b * spec.obs_dim];
+        let codes = vec![0u32; b];
         let reqs = [
             ModelRequest::CodeProbs {
                 states: states.clone(),
