@@ -50,9 +50,6 @@ pub(super) fn thread_main(
     let mut first = true;
     let label = thread.to_string();
     let mut margins = MarginLearner::new(cfg.min_margin_ms, label.clone());
-    // A warm-up round (every kind at the largest batch) is what a full loop costs: the first
-    // estimate of the loop time, before a loop has been timed.
-    let mut warm_round = None;
     loop {
         let built = catch_unwind(AssertUnwindSafe(|| factory(thread)));
         let mut evaluator = match built {
@@ -66,10 +63,7 @@ pub(super) fn thread_main(
         if first {
             if cfg.warmup {
                 match warmup(evaluator.as_mut(), &spec, &cfg) {
-                    Ok(t) => {
-                        margins.seed(t);
-                        warm_round = Some(t.as_secs_f64());
-                    }
+                    Ok(t) => margins.seed(t),
                     Err(e) => return fail_all(&rx, &state, format!("warm-up failed: {e}")),
                 }
             }
@@ -85,7 +79,7 @@ pub(super) fn thread_main(
             clock: clock.clone(),
             recent: HashMap::new(),
             costs: RowCosts::default(),
-            loop_secs: warm_round,
+            loop_secs: None,
             thread: label.clone(),
             recent_loops: Default::default(),
         };
@@ -208,8 +202,7 @@ struct Loop<'a> {
     recent: HashMap<usize, Instant>,
     /// What a forward pass costs per row, from the passes run.
     costs: RowCosts,
-    /// Running mean of one loop's passes, seconds (from the warm-up's full round until a loop
-    /// is timed; None without a warm-up before the first).
+    /// Running mean of one loop's passes, seconds (None before the first).
     loop_secs: Option<f64>,
     /// The `thread` label of this thread's metrics.
     thread: String,
@@ -439,8 +432,8 @@ impl Loop<'_> {
     /// rows go to searches that can still use them. A search without an answer yet whose root
     /// would not be expanded a loop before its deadline (its pending request, then one loop per
     /// call left, counted at the recent loops' 90th percentile) falls back to the prior's answer, two one-row calls, instead of answering
-    /// DEADLINE_EXCEEDED at the deadline. Nothing is judged without a loop time (timed, or the
-    /// warm-up's round).
+    /// DEADLINE_EXCEEDED at the deadline. Nothing is judged before a loop is timed (a warm-up
+    /// round at the largest batch is no loop time: it made a lone episode fall back).
     fn answer_the_unreachable(&mut self, now: Instant) {
         let Some(loop_secs) = self.loop_secs else {
             return;
