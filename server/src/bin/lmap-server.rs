@@ -118,7 +118,11 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    match rt.block_on(run(cfg)) {
+    let result = rt.block_on(run(cfg));
+    // Tasks still spawned on the runtime (the health watcher of a start-up cut short by a
+    // signal) would go on logging after the exit line: stop them first.
+    rt.shutdown_timeout(std::time::Duration::from_secs(5));
+    match result {
         Ok(()) => {
             tracing::info!("exit 0");
             ExitCode::SUCCESS

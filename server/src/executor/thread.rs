@@ -431,7 +431,7 @@ impl Loop<'_> {
     /// loop time. The decision would be the same at the deadline; now, it is on time and its
     /// rows go to searches that can still use them. A search without an answer yet whose root
     /// would not be expanded a loop before its deadline (its pending request, then one loop per
-    /// call left, counted at the recent loops' 90th percentile) falls back to the prior's answer, two one-row calls, instead of answering
+    /// call left, counted at the recent loops' 90th percentile), on a thread it shares, falls back to the prior's answer, two one-row calls, instead of answering
     /// DEADLINE_EXCEEDED at the deadline. Nothing is judged before a loop is timed (a warm-up
     /// round at the largest batch is no loop time: it made a lone episode fall back).
     fn answer_the_unreachable(&mut self, now: Instant) {
@@ -446,6 +446,10 @@ impl Loop<'_> {
         let mut order: Vec<usize> = (0..wants.len()).collect();
         order.sort_by_key(|&k| (wants[k].kind, wants[k].priority, wants[k].deadline));
         let (mut early, mut fall_back) = (Vec::new(), Vec::new());
+        // Alone, a search's loops are its own calls: the recent loop times (its own big levels
+        // and rounds among them) say nothing of its root's next, small calls, and no other
+        // search would get the rows it gives up.
+        let shared = self.active.len() > 1;
         let (mut kind, mut rows_ahead, mut ahead) = (None, 0usize, 0usize);
         for &k in &order {
             let p = &wants[k];
@@ -467,7 +471,7 @@ impl Loop<'_> {
                     early.push(ids[k]); // its rows leave the queue
                     continue;
                 }
-            } else if search.can_fall_back() {
+            } else if shared && search.can_fall_back() {
                 // Judged at slow loops: falling back late is an error, early only a shallower
                 // answer.
                 let answer = now + slow_loops(n + search.requests_to_answer().saturating_sub(1));
