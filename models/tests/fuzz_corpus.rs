@@ -8,6 +8,7 @@
 mod replay;
 
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use lmap_models::checkpoint::{
     new_prior, new_vqvae, parameter_counts, write_manifest, MANIFEST_FILE,
@@ -35,13 +36,31 @@ fn checkpoint_load_corpus_and_mutations() {
     assert!(runs > 0 || budget.is_zero());
 }
 
+/// `dataset_validate` on structured inputs only (an odd first byte). Mutated raw HDF5 bytes reach
+/// libhdf5's own segfaults (docs/fuzzing.md, finding 6), which no check in safe Rust can come
+/// before and which `lmap-train` contains in a child process; in this process they would kill
+/// the test binary. libFuzzer still mutates raw bytes (`fuzz/`), and the raw seeds are replayed.
+fn structured_dataset_validate(data: &[u8]) {
+    if data.first().is_some_and(|b| b % 2 == 1) {
+        dataset_validate(data);
+    }
+}
+
 #[test]
 fn dataset_validate_corpus_and_mutations() {
+    let corpus = corpus("dataset_validate");
+    replay::replay(
+        "dataset_validate",
+        &corpus,
+        dataset_validate,
+        Duration::ZERO,
+        0x15,
+    );
     let budget = replay::budget(10.0);
     let (_, runs) = replay::replay(
         "dataset_validate",
-        &corpus("dataset_validate"),
-        dataset_validate,
+        &corpus,
+        structured_dataset_validate,
         budget,
         0x15,
     );
