@@ -19,14 +19,14 @@ import tempfile
 t, cap = sys.argv[1], int(sys.argv[2])
 rounds = int(sys.argv[3]) if len(sys.argv) > 3 else 3
 root = os.path.dirname(os.path.abspath(__file__))
-corpus, work = f'{root}/corpus/{t}', f'{root}/work/{t}'
+corpus, work = os.path.join(root, 'corpus', t), os.path.join(root, 'work', t)
 os.makedirs(work, exist_ok=True)
 for f in os.listdir(corpus):
     if not f.startswith(('gen-', 'regress-', 'cov-')):
         shutil.move(os.path.join(corpus, f), os.path.join(work, f))
 lib = os.path.join(os.path.dirname(root), '.deps', 'libtorch', 'lib')
 env = dict(os.environ, LD_LIBRARY_PATH=lib)
-binary = f'{root}/target/x86_64-unknown-linux-gnu/release/{t}'
+binary = os.path.join(root, 'target', 'x86_64-unknown-linux-gnu', 'release', t)
 
 
 scratch = tempfile.mkdtemp(prefix=f'pick-seeds-{t}-')
