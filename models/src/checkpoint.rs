@@ -124,6 +124,10 @@ pub struct Manifest {
     /// this field (the shipped zoo) have none, and their files are checked by content only.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub files: BTreeMap<String, FileRecord>,
+    /// Set when the weights were imported from another implementation (`lmap-train
+    /// import-official`): where they came from, and the planner setting that reproduces it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub import: Option<crate::official::ImportRecord>,
 }
 
 impl Manifest {
@@ -149,6 +153,7 @@ impl Manifest {
             vqvae_validation: None,
             prior_validation: None,
             files: BTreeMap::new(),
+            import: None,
         }
     }
 

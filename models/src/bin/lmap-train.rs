@@ -57,6 +57,9 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Import a checkpoint of the official L-MAP code (its `state_*.pt` VQ-VAE and
+    /// `prior_state_*.pt` prior) as an lmap checkpoint directory; serve it with compat = official.
+    ImportOfficial(ImportArgs),
     /// Internal: the child of [`check_dataset_in_child`]; reads a dataset file as `vqvae` or
     /// `prior` would, prints the error on stdout and exits 1 when it is refused.
     #[command(hide = true)]
@@ -69,6 +72,167 @@ enum Command {
         #[arg(long)]
         every: Option<usize>,
     },
+}
+
+#[derive(Args)]
+struct ImportArgs {
+    /// The official VQ-VAE file (`state_{epoch}.pt`, written by the official scripts/train.py).
+    #[arg(long, required_unless_present = "from")]
+    vqvae: Option<PathBuf>,
+    /// The official prior file (`prior_state_{epoch}.pt`, written by scripts/trainprior.py).
+    #[arg(long, required_unless_present = "from")]
+    prior: Option<PathBuf>,
+    /// An official run directory instead: its latest (largest-numbered) `state_*.pt` and
+    /// `prior_state_*.pt`.
+    #[arg(long, conflicts_with_all = ["vqvae", "prior"])]
+    from: Option<PathBuf>,
+    /// The environment id recorded in the manifest (a D4RL name such as hopper-medium-replay-v2);
+    /// without it, the dataset's metadata/env_id.
+    #[arg(long)]
+    env: Option<String>,
+    /// The official config family (base, adroit, antmaze); without it, chosen from --env as the
+    /// official config/vqvae.py does.
+    #[arg(long)]
+    family: Option<String>,
+    /// The D4RL-format dataset the official models were trained on: the normalisation statistics
+    /// are computed from it as the official code does.
+    #[arg(long, required_unless_present = "stats", conflicts_with = "stats")]
+    dataset: Option<PathBuf>,
+    /// Explicit normalisation statistics instead: a JSON object with obs_mean, obs_std, act_mean,
+    /// act_std (normalized = (x - mean) / std), return_mean, return_std.
+    #[arg(long)]
+    stats: Option<PathBuf>,
+    /// Attention heads (n_head; the tensors cannot show it) [default: the family's, 4].
+    #[arg(long)]
+    heads: Option<usize>,
+    /// Accept network sizes other than the family's (width, layers, K, code dimension).
+    #[arg(long)]
+    any_size: bool,
+    /// The checkpoint directory to write (must not hold a checkpoint yet).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// The latest `{prefix}{N}.pt` of an official run directory (the largest N).
+fn latest_state(dir: &Path, prefix: &str) -> Result<PathBuf> {
+    let mut best: Option<(u64, PathBuf)> = None;
+    let entries =
+        std::fs::read_dir(dir).with_context(|| format!("--from: reading {}", dir.display()))?;
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(n) = name
+            .strip_prefix(prefix)
+            .and_then(|r| r.strip_suffix(".pt"))
+            .and_then(|n| n.parse::<u64>().ok())
+        else {
+            continue;
+        };
+        if best.as_ref().is_none_or(|(m, _)| n > *m) {
+            best = Some((n, e.path()));
+        }
+    }
+    match best {
+        Some((_, p)) => Ok(p),
+        None => bail!("--from: {} has no {prefix}N.pt", dir.display()),
+    }
+}
+
+fn import_official(a: ImportArgs) -> Result<()> {
+    use lmap_models::official::{
+        import_official, Family, FamilyConfig, ImportOptions, StateDict, Statistics,
+        OFFICIAL_TIMEOUT_EVERY,
+    };
+    if a.out.join(lmap_models::checkpoint::MANIFEST_FILE).exists() {
+        bail!("--out: {} already holds a checkpoint", a.out.display());
+    }
+    let (vqvae, prior) = match &a.from {
+        Some(dir) => (
+            latest_state(dir, "state_")?,
+            latest_state(dir, "prior_state_")?,
+        ),
+        None => (
+            a.vqvae.clone().context("--vqvae: required")?,
+            a.prior.clone().context("--prior: required")?,
+        ),
+    };
+    if let Some(path) = &a.dataset {
+        check_dataset_in_child(path, None, Some(OFFICIAL_TIMEOUT_EVERY))?;
+    }
+    let env_id = match a
+        .env
+        .clone()
+        .or_else(|| a.dataset.as_deref().and_then(metadata_env_id))
+    {
+        Some(id) => id,
+        None => bail!("--env: name the environment (the dataset has no metadata/env_id)"),
+    };
+    let family = match &a.family {
+        Some(f) => Family::parse(f)?,
+        None => Family::for_env(&env_id)?,
+    };
+    let opts = ImportOptions {
+        env_id: env_id.clone(),
+        family: Some(family),
+        heads: a.heads,
+        any_size: a.any_size,
+    };
+    let vqvae = StateDict::read(&vqvae).context("--vqvae")?;
+    let prior = StateDict::read(&prior).context("--prior")?;
+    let data;
+    let statistics = match (&a.dataset, &a.stats) {
+        (Some(path), _) => {
+            data = RawDataset::read_hdf5(path, OFFICIAL_TIMEOUT_EVERY)?;
+            let cfg = FamilyConfig::of(family, &env_id);
+            eprintln!(
+                "dataset {}: {} steps; statistics as the official code computes them \
+                 (normalize = {})",
+                path.display(),
+                data.len(),
+                cfg.normalize
+            );
+            Statistics::Dataset {
+                data: &data,
+                name: format!("{} ({})", path.display(), file_digest(path)?),
+            }
+        }
+        (None, Some(path)) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("--stats: reading {}", path.display()))?;
+            let stats = serde_json::from_str(&text)
+                .with_context(|| format!("--stats: {}", path.display()))?;
+            Statistics::Explicit {
+                stats,
+                name: format!("{} ({})", path.display(), file_digest(path)?),
+            }
+        }
+        (None, None) => bail!("--dataset or --stats: one is required"),
+    };
+    let ckpt = import_official(vqvae, prior, statistics, &opts)?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("--out: creating {}", a.out.display()))?;
+    ckpt.save(&a.out)?;
+    // What the server does with it.
+    let loaded = lmap_models::Checkpoint::load(&a.out, tch::Device::Cpu)
+        .with_context(|| format!("reloading {}", a.out.display()))?;
+    let m = &loaded.manifest;
+    println!(
+        "imported {} ({:?} family): O = {}, A = {}, T = {}, width {} × {} heads, layers {}/{}/{}, \
+         K = {}, code dim {}\nwrote {}; serve it with the planner setting compat = official",
+        m.env.env_id,
+        family,
+        m.shape.obs_dim,
+        m.shape.act_dim,
+        m.shape.tokens_per_window,
+        m.model.width,
+        m.model.heads,
+        m.model.encoder_layers,
+        m.model.decoder_layers,
+        m.model.prior_layers,
+        m.model.codebook_size,
+        m.model.code_dim,
+        a.out.display()
+    );
+    Ok(())
 }
 
 #[derive(Args)]
@@ -293,6 +457,7 @@ fn main() -> Result<()> {
     lmap_models::set_threads(cli.threads);
     match cli.command {
         Command::CheckDataset { path, env, every } => check_dataset(&path, env, every),
+        Command::ImportOfficial(a) => import_official(a)?,
         Command::Vqvae(a) => {
             check_dataset_in_child(&a.data, a.env.as_deref(), None)?;
             let env_id = match a.env.clone().or_else(|| metadata_env_id(&a.data)) {
