@@ -94,13 +94,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def make_checkpoint(directory: Path) -> Path:
+def make_checkpoint(directory: Path, seed: int = 0) -> Path:
+    """A small point-mass checkpoint in directory/pointmass (another seed: other weights, another digest)."""
     train = binary("LMAP_TRAIN_BIN", "lmap-train", "lmap-models")
     data, ck = directory / "data.hdf5", directory / "pointmass"
+    seeded = ["--seed", str(seed)] if seed else []
     for args in (["synth", "--out", str(data), "--steps", "3000"],
                  ["vqvae", "--data", str(data), "--env", "synthetic/pointmass", "--out", str(ck),
-                  "--steps", "30", "--batch-size", "64", "--quiet"],
-                 ["prior", "--ckpt", str(ck), "--data", str(data), "--steps", "30", "--batch-size", "64", "--quiet"]):
+                  "--steps", "30", "--batch-size", "64", "--quiet", *seeded],
+                 ["prior", "--ckpt", str(ck), "--data", str(data), "--steps", "30", "--batch-size", "64", "--quiet",
+                  *seeded]):
         subprocess.run([str(train), *args], cwd=ROOT, check=True, timeout=600, stdout=subprocess.DEVNULL)
     return ck
 
@@ -108,12 +111,13 @@ def make_checkpoint(directory: Path) -> Path:
 class Server:
     """One lmap-server process on free loopback ports (gRPC + /metrics)."""
 
-    def __init__(self, checkpoint: Path, log: Path, *extra: str):
+    def __init__(self, checkpoint: Path | None, log: Path, *extra: str, repository: Path | None = None):
         self.port, self.metrics_port = free_port(), free_port()
         self.address = f"127.0.0.1:{self.port}"
         self.metrics_url = f"http://127.0.0.1:{self.metrics_port}/metrics"
         self.log = log
-        args = [str(binary("LMAP_SERVER_BIN", "lmap-server", "lmap-server")), "--checkpoint", str(checkpoint),
+        source = ["--model-repository", str(repository)] if repository else ["--checkpoint", str(checkpoint)]
+        args = [str(binary("LMAP_SERVER_BIN", "lmap-server", "lmap-server")), *source,
                 "--listen", self.address, "--metrics-listen", f"127.0.0.1:{self.metrics_port}",
                 "--log-format", "json", "--session-ttl-s", "120", *extra]
         with open(log, "wb") as f:

@@ -87,7 +87,7 @@ def test_real_server_plans_reports_metrics_and_drains_on_sigterm(server):
     assert metric_sum(text, "lmap_stream_messages_total", kind="act", code="OK") == 3
     assert metric_sum(text, "lmap_act_duration_seconds_count") == acts + 3
     assert metric_sum(text, "lmap_decision_iterations_count") == 18
-    assert metric_sum(text, "lmap_model_forward_seconds_count", model="prior") > 0
+    assert metric_sum(text, "lmap_model_forward_seconds_count", network="prior") > 0
     assert metric_sum(text, "lmap_sessions_active") == 0
     assert 'lmap_build_info{version="' in text
 

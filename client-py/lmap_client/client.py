@@ -5,7 +5,7 @@ Sync::
     from lmap_client.client import PlannerClient
     with PlannerClient("localhost:50051") as client:          # or "a:50051,b:50051", token=..., root_cert=...
         info = client.get_model_info()
-        with client.episode(seed=7, budget_ms=50, root_candidates=32) as ep:
+        with client.episode(seed=7, budget_ms=50, root_candidates=32) as ep:   # model="walker": one of several
             obs, _ = env.reset(seed=7)
             while True:
                 action = ep.act(obs)                          # np.float32 [act_dim]
@@ -13,6 +13,11 @@ Sync::
                 obs, r, term, trunc, _ = env.step(action)
                 if term or trunc:
                     break
+
+Models: a server with several models (``lmap-server --model-repository DIR``) needs each episode to name one:
+``PlannerClient(..., model="walker")`` for every episode of the client, or ``episode(..., model="walker")`` for
+one; ``get_model_info()`` then describes that model (with no model named, its ``models`` lists them all). The
+episode's ``model`` and ``model_version`` say what it plans with; a reload of the model does not move it.
 
 Async: ``AsyncPlannerClient`` has the same methods as coroutines and ``async with client.episode(...) as ep:
 action = await ep.act(obs)``. Streams: ``client.stream()`` opens one ``ActStream`` (bound to one replica) whose
@@ -280,8 +285,10 @@ class _Base:
                  tls: bool | None = None, retry: RetryPolicy | None = None, timeout_s: float = 30.0,
                  act_timeout_slack_s: float = 10.0, client_episode_ids: bool = True, vnodes: int = DEFAULT_VNODES,
                  metadata: Iterable[tuple[str, str]] = (), channel_options: Sequence[tuple[str, Any]] = (),
-                 connect_timeout_s: float = 2.0, failover: bool = True, down_s: float = 5.0) -> None:
+                 connect_timeout_s: float = 2.0, failover: bool = True, down_s: float = 5.0,
+                 model: str = "") -> None:
         self.replicas = split_servers(servers)
+        self.model = model
         self.ring = HashRing(self.replicas, vnodes)
         self.retry = retry if retry is not None else RetryPolicy()
         self.timeout_s = timeout_s
@@ -319,7 +326,10 @@ class _Base:
             episode_id = new_episode_id() if self.client_episode_ids else ""
         if not episode_id and len(self.replicas) > 1:
             raise ValueError("routing over several servers needs a client-chosen episode id")
-        req = pb.StartEpisodeRequest(episode_id=episode_id, overrides=settings_message(overrides))
+        # ``model`` is the one keyword of the start calls that is not a planner setting.
+        overrides = dict(overrides)
+        model = str(overrides.pop("model", None) or self.model)
+        req = pb.StartEpisodeRequest(episode_id=episode_id, overrides=settings_message(overrides), model=model)
         if seed is not None:
             req.seed = int(seed)
         if budget_ms is not None:
@@ -329,7 +339,8 @@ class _Base:
     @staticmethod
     def _restart_request(ep: Episode) -> pb.StartEpisodeRequest:
         """StartEpisode of ``ep`` elsewhere: its id, seed, default budget and every setting it had."""
-        req = pb.StartEpisodeRequest(episode_id=ep.id, seed=ep.seed, default_budget_ms=ep.default_budget_ms)
+        req = pb.StartEpisodeRequest(episode_id=ep.id, seed=ep.seed, default_budget_ms=ep.default_budget_ms,
+                                     model=ep.model)
         req.overrides.CopyFrom(ep.settings)
         return req
 
@@ -592,7 +603,7 @@ class PlannerClient(_Base):
 
     def get_model_info(self, replica: str | None = None, timeout: float | None = None) -> pb.ModelInfo:
         """pb.ModelInfo of one replica (the first by default). Retried."""
-        return self._call(replica or self.replicas[0], "GetModelInfo", pb.GetModelInfoRequest(),
+        return self._call(replica or self.replicas[0], "GetModelInfo", pb.GetModelInfoRequest(model=self.model),
                           timeout=timeout or self.timeout_s, retry=True)
 
     def get_model_infos(self) -> dict[str, pb.ModelInfo]:
@@ -688,6 +699,9 @@ class Episode:
         self.seed: int = int(start_response.seed)
         self.default_budget_ms: int = int(start_response.default_budget_ms)
         self.settings: pb.PlannerSettings = start_response.settings
+        # The served model and version it plans with (a server reload does not move it).
+        self.model: str = start_response.model
+        self.model_version: str = start_response.model_version
         self.replica = replica
         self.max_iterations = max_iterations
         self.execute_actions = execute_actions

@@ -76,6 +76,10 @@ class EpisodeNotFound(LmapError):
     """The episode id is not (or no longer) open: ``.reason`` is unknown, ended, expired or evicted."""
 
 
+class ModelNotFound(LmapError):
+    """NOT_FOUND on ``model``: the server serves no model of that name (the message lists those it serves)."""
+
+
 class EpisodeExists(LmapError):
     """StartEpisode with a client-chosen id that is already open."""
 
@@ -145,9 +149,11 @@ _BY_CODE: dict[grpc.StatusCode, type[LmapError]] = {
 _BY_VALUE: dict[int, grpc.StatusCode] = {c.value[0]: c for c in grpc.StatusCode}
 
 
-def error_class(code: grpc.StatusCode, reason: str = "") -> type[LmapError]:
+def error_class(code: grpc.StatusCode, reason: str = "", field: str = "") -> type[LmapError]:
     if code == grpc.StatusCode.FAILED_PRECONDITION and reason == "busy":
         return EpisodeBusy
+    if code == grpc.StatusCode.NOT_FOUND and field == "model":
+        return ModelNotFound
     return _BY_CODE.get(code, ServerError)
 
 
@@ -156,7 +162,7 @@ def make_error(code: grpc.StatusCode | int, message: str = "", field: str = "", 
     """The typed exception of a status (``code`` may be the numeric google.rpc.Code, as in StreamError)."""
     if not isinstance(code, grpc.StatusCode):
         code = _BY_VALUE.get(int(code), grpc.StatusCode.UNKNOWN)
-    return error_class(code, reason)(code, message, field, reason, replica, method)
+    return error_class(code, reason, field)(code, message, field, reason, replica, method)
 
 
 def _metadata_value(metadata: Any, key: str) -> str:

@@ -8,6 +8,9 @@ Examples::
     # baselines through the same loop and seeds
     python -m lmap_client.evaluate --env lmap/HopperModNoise-v0 --policy random --episodes 100 --workers 8
     python -m lmap_client.evaluate --env lmap/HopperModNoise-v0 --policy actor:runs/R/actors/step_00200000.npz
+    # several models of one server (lmap-server --model-repository) on the same episodes: one table
+    python -m lmap_client.evaluate --env lmap/HopperModNoise-v0 --server localhost:50051 \\
+        --model hopper-mod-s1 --model hopper-mod-s2 --episodes 20 --out runs/eval/seeds
 
 Exit status: 0 when every episode finished, 1 when some failed (their errors are in episodes.csv), 2 on
 bad arguments or when the servers do not answer GetModelInfo.
@@ -21,7 +24,15 @@ import os
 import sys
 from pathlib import Path
 
-from .farm import FarmConfig, evaluate, format_summary, write_outputs
+from .farm import (
+    FarmConfig,
+    evaluate,
+    evaluate_models,
+    format_comparison,
+    format_summary,
+    write_comparison,
+    write_outputs,
+)
 
 
 def _kv(text: str) -> tuple[str, object]:
@@ -45,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="episode k resets the env with seed+k")
     p.add_argument("--server", default=os.environ.get("LMAP_SERVER", ""),
                    help="ADDR[,ADDR...] of the planner replicas (default $LMAP_SERVER); https:// turns TLS on")
+    p.add_argument("--model", action="append", default=[], metavar="NAME",
+                   help="served model to plan with (a server with several); repeated: each model on the same "
+                        "episodes, one table (models.md, models.csv) and each model's outputs in OUT/NAME/")
     p.add_argument("--budget-ms", type=int, default=None, help="per-decision budget (default: the server's)")
     p.add_argument("--max-iterations", type=int, default=None, help="iteration cap per decision")
     p.add_argument("--execute-actions", type=int, default=1, help="actions of each macro executed per Act")
@@ -82,7 +96,8 @@ def config_from_args(args: argparse.Namespace) -> FarmConfig:
                       execute_actions=args.execute_actions, overrides=dict(parse_override(o) for o in args.override),
                       token=token, root_cert=args.root_cert, tls=True if args.tls else None, stream=args.stream,
                       deterministic=args.deterministic, max_steps=args.max_steps, env_kwargs=dict(args.env_kwarg),
-                      ref=tuple(args.ref) if args.ref else None, alpha=args.alpha)
+                      ref=tuple(args.ref) if args.ref else None, alpha=args.alpha,
+                      model=args.model[0] if len(args.model) == 1 else "")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,16 +111,25 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--plots needs --out")
     from .errors import LmapError
 
+    several = len(args.model) > 1
     try:
-        result = evaluate(cfg, ray_address=args.ray, progress=not args.no_progress)
-    except LmapError as e:  # e.g. no server answers GetModelInfo
+        results = (evaluate_models(cfg, args.model, ray_address=args.ray, progress=not args.no_progress) if several
+                   else [evaluate(cfg, ray_address=args.ray, progress=not args.no_progress)])
+    except ValueError as e:
+        parser.error(str(e))
+    except LmapError as e:  # e.g. no server answers GetModelInfo, or it serves no such model
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(format_summary(result.summary))
+    for result in results:
+        print(format_summary(result.summary))
+    if several:
+        print(format_comparison(results))
     if args.out:
-        for path in write_outputs(result, args.out, plots=args.plots):
+        paths = (write_comparison(results, args.out, plots=args.plots) if several
+                 else write_outputs(results[0], args.out, plots=args.plots))
+        for path in paths:
             print(f"wrote {path}")
-    failed = [r for r in result.rows if r["error"]]
+    failed = [r for result in results for r in result.rows if r["error"]]
     for r in failed[:5]:
         print(f"episode {r['episode']} failed: {r['error']}", file=sys.stderr)
     return 1 if failed else 0

@@ -34,8 +34,8 @@ import multiprocessing as mp
 import os
 import sys
 import time
-from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, cast
 
@@ -52,7 +52,7 @@ CSV_COLUMNS = [
     "episode", "env_seed", "planner_seed", "policy", "return", "normalized_score", "length", "terminated",
     "truncated", "decisions", "latency_p50_ms", "latency_p99_ms", "latency_mean_ms", "iterations_mean",
     "budget_cut_frac", "expected_return_mean", "deadline_retries", "failovers", "failover_stall_s", "replica",
-    "episode_id", "worker", "wall_s", "error",
+    "episode_id", "model", "model_version", "worker", "wall_s", "error",
 ]
 # Columns that vary from run to run (timing, placement); everything else is a function of (seed, k).
 NONDETERMINISTIC_COLUMNS = {"latency_p50_ms", "latency_p99_ms", "latency_mean_ms", "worker", "wall_s", "episode_id",
@@ -93,6 +93,7 @@ class FarmConfig:
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     ref: tuple[float, float] | None = None  # (random, expert) returns for normalisation
     alpha: float = 0.1  # CVaR level
+    model: str = ""  # lmap: the served model to plan with ("": the server's only one)
 
     def __post_init__(self) -> None:
         if self.policy != "lmap" and self.policy != "random" and not self.policy.startswith("actor:"):
@@ -175,7 +176,8 @@ class _LmapPolicy:
         from .client import PlannerClient
 
         self.cfg = cfg
-        self.client = PlannerClient(cfg.servers, token=cfg.token, root_cert=cfg.root_cert, tls=cfg.tls)
+        self.client = PlannerClient(cfg.servers, token=cfg.token, root_cert=cfg.root_cert, tls=cfg.tls,
+                                    model=cfg.model)
         self.streams: dict[str, ActStream] = {}
         self.ep: Episode | None = None
         self.played: Episode | None = None  # the last episode begun (kept after end, for stats)
@@ -198,7 +200,8 @@ class _LmapPolicy:
                              max_iterations=self.cfg.max_iterations, execute_actions=self.cfg.execute_actions,
                              **self.cfg.overrides)
         self.ep = self.played = ep
-        return {"planner_seed": ep.seed, "episode_id": ep.id, "replica": ep.replica}
+        return {"planner_seed": ep.seed, "episode_id": ep.id, "replica": ep.replica, "model": ep.model,
+                "model_version": ep.model_version}
 
     def decide(self, obs: npt.NDArray[Any]) -> tuple[npt.NDArray[Any], dict[str, Any]]:
         from .errors import DeadlineExceeded
@@ -547,7 +550,7 @@ def _model_info(cfg: FarmConfig) -> dict[str, Any]:
         return {}
     from .client import PlannerClient, message_dict
 
-    with PlannerClient(cfg.servers, token=cfg.token, root_cert=cfg.root_cert, tls=cfg.tls) as client:
+    with PlannerClient(cfg.servers, token=cfg.token, root_cert=cfg.root_cert, tls=cfg.tls, model=cfg.model) as client:
         infos = {r: message_dict(i) for r, i in client.get_model_infos().items()}
     digests = {i["model_digest"] for i in infos.values()}
     if len(digests) > 1:
@@ -579,3 +582,73 @@ def evaluate(cfg: FarmConfig, *, ray_address: str | None = None, progress: bool 
             bar.set_postfix_str(f"R={row['return']:.1f}" + (" ERR" if row["error"] else ""), refresh=False)
     rows.sort(key=lambda r: r["episode"])
     return FarmResult(cfg, rows, summarize(cfg, rows), model_info, time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------------------------------- several models
+
+
+def evaluate_models(cfg: FarmConfig, models: Sequence[str], **kwargs: Any) -> list[FarmResult]:
+    """Evaluate each served model (``lmap-server --model-repository``) on the same episodes: the same env seeds and
+    planner seeds, one farm run after another, so that the table compares models and nothing else."""
+    if cfg.policy != "lmap":
+        raise ValueError("models: only the lmap policy plans with a served model")
+    if len(set(models)) != len(models) or not models:
+        raise ValueError(f"models: expected distinct names, got {list(models)}")
+    return [evaluate(replace(cfg, model=m), **kwargs) for m in models]
+
+
+COMPARISON_COLUMNS = ["model", "model_version", "model_digest", "episodes", "failed", "return_mean", "return_stderr",
+                      "return_cvar", "score_mean", "score_stderr", "score_cvar", "latency_p50_ms", "latency_p99_ms",
+                      "iterations_mean"]
+
+
+def comparison_rows(results: Sequence[FarmResult]) -> list[dict[str, Any]]:
+    """One row per model: its version and digest (as the first replica served them), scores and latency."""
+    rows = []
+    for r in results:
+        s, a = r.summary, f"cvar{r.summary['alpha']:g}"
+        info: dict[str, Any] = next(iter(r.model_info.values()), {})
+        versions = sorted({str(x["model_version"]) for x in r.rows if x.get("model_version")})
+        ret, ns, lat, its = s.get("return"), s.get("normalized_score"), s.get("latency_ms"), \
+            s.get("iterations_per_decision")
+        rows.append({"model": r.config.model, "model_version": ",".join(versions) or info.get("model_version", ""),
+                     "model_digest": info.get("model_digest", ""), "episodes": s["episodes"], "failed": s["failed"],
+                     "return_mean": ret["mean"] if ret else "", "return_stderr": ret["stderr"] if ret else "",
+                     "return_cvar": ret[a] if ret else "", "score_mean": ns["mean"] if ns else "",
+                     "score_stderr": ns["stderr"] if ns else "", "score_cvar": ns[a] if ns else "",
+                     "latency_p50_ms": lat["p50"] if lat else "", "latency_p99_ms": lat["p99"] if lat else "",
+                     "iterations_mean": its["mean"] if its else ""})
+    return rows
+
+
+def format_comparison(results: Sequence[FarmResult]) -> str:
+    """The models side by side, as a Markdown table."""
+    def num(v: Any, fmt: str) -> str:
+        return fmt.format(v) if isinstance(v, int | float) else "n/a"
+
+    a = f"{results[0].summary['alpha']:g}" if results else ""
+    head = ["model", "version", "episodes", "failed", "return", f"CVaR{a}", "normalized score", "p50 ms", "p99 ms"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in comparison_rows(results):
+        cells = [row["model"], row["model_version"], str(row["episodes"]), str(row["failed"]),
+                 f"{num(row['return_mean'], '{:.1f}')} ± {num(row['return_stderr'], '{:.1f}')}",
+                 num(row["return_cvar"], "{:.1f}"),
+                 f"{num(row['score_mean'], '{:.1f}')} ± {num(row['score_stderr'], '{:.1f}')}",
+                 num(row["latency_p50_ms"], "{:.1f}"), num(row["latency_p99_ms"], "{:.1f}")]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_comparison(results: Sequence[FarmResult], out_dir: str | Path, plots: bool = False) -> list[Path]:
+    """models.csv and models.md (the table) in out_dir, and each model's own outputs in out_dir/MODEL/."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "models.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COMPARISON_COLUMNS)
+        w.writeheader()
+        w.writerows(comparison_rows(results))
+    (out / "models.md").write_text(format_comparison(results) + "\n")
+    written = [out / "models.csv", out / "models.md"]
+    for r in results:
+        written += write_outputs(r, out / r.config.model, plots=plots)
+    return written

@@ -70,6 +70,13 @@ groups:
         labels: {severity: critical}
         annotations:
           summary: "{{ $labels.instance }}: lmap executor not ready (down, restarted, panicked or model errors)"
+      # A new version in the model repository could not be loaded or warmed up: the old version
+      # goes on serving, and the new one is not tried again until its manifest changes.
+      - alert: LmapModelVersionRefused
+        expr: increase(lmap_model_loads_total{outcome="refused"}[15m]) > 0
+        labels: {severity: warning}
+        annotations:
+          summary: "{{ $labels.instance }}: a new version of model {{ $labels.model }} was refused (see the server log)"
       # Acts arrive but no decisions come out.
       - alert: LmapExecutorStalled
         expr: |

@@ -197,8 +197,14 @@ impl Default for ExecutorConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ServerConfig {
-    /// Checkpoint directory (manifest.json + weights). Required.
+    /// Checkpoint directory (manifest.json + weights), served as one model. This or
+    /// `model_repository` is required.
     pub checkpoint: Option<PathBuf>,
+    /// Model repository: a folder per model, each a checkpoint or numbered version folders
+    /// (see `lmap_server::repository`), every model served under its folder's name.
+    pub model_repository: Option<PathBuf>,
+    /// Seconds between scans of the model repository for new versions (0: never rescan).
+    pub repository_poll_s: f64,
     /// gRPC listen address.
     pub listen: SocketAddr,
     /// Prometheus `/metrics` listen address.
@@ -247,6 +253,8 @@ impl Default for ServerConfig {
     fn default() -> Self {
         ServerConfig {
             checkpoint: None,
+            model_repository: None,
+            repository_poll_s: 2.0,
             listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
             metrics_listen: SocketAddr::from(([127, 0, 0, 1], 9090)),
             metrics: true,
@@ -304,9 +312,18 @@ pub struct Args {
     /// TOML config file (sections: top level, [limits], [executor], [planner], [tls]).
     #[arg(long, env = "LMAP_CONFIG")]
     pub config: Option<PathBuf>,
-    /// Checkpoint directory to serve (required here or in the file).
-    #[arg(long, env = "LMAP_CHECKPOINT")]
+    /// Checkpoint directory to serve as one model (this or --model-repository is required,
+    /// here or in the file).
+    #[arg(long, env = "LMAP_CHECKPOINT", conflicts_with = "model_repository")]
     pub checkpoint: Option<PathBuf>,
+    /// Model repository to serve: a folder per model (a checkpoint, or numbered version
+    /// folders of which the highest is served), each under its folder's name; new versions are
+    /// loaded without a restart.
+    #[arg(long, env = "LMAP_MODEL_REPOSITORY")]
+    pub model_repository: Option<PathBuf>,
+    /// Seconds between scans of the model repository for new versions; 0: never [default: 2].
+    #[arg(long, env = "LMAP_REPOSITORY_POLL_S")]
+    pub repository_poll_s: Option<f64>,
     /// gRPC listen address [default: 127.0.0.1:50051].
     #[arg(long, env = "LMAP_LISTEN")]
     pub listen: Option<SocketAddr>,
@@ -490,8 +507,17 @@ impl ServerConfig {
         if let Some(p) = &a.precision {
             self.executor.precision = p.clone();
         }
+        // A flag or variable naming one source replaces the other one of the file.
         if a.checkpoint.is_some() {
             self.checkpoint = a.checkpoint.clone();
+            self.model_repository = None;
+        }
+        if a.model_repository.is_some() {
+            self.model_repository = a.model_repository.clone();
+            self.checkpoint = None;
+        }
+        if let Some(p) = a.repository_poll_s {
+            self.repository_poll_s = p;
         }
         if a.auth_token_file.is_some() {
             self.auth_token_file = a.auth_token_file.clone();
@@ -615,8 +641,28 @@ impl ServerConfig {
                 return Err(invalid(field, format!("{v} exceeds the limit {max}")));
             }
         }
-        if self.checkpoint.is_none() {
-            return Err(invalid("checkpoint", "is required (--checkpoint DIR)"));
+        match (&self.checkpoint, &self.model_repository) {
+            (None, None) => {
+                return Err(invalid(
+                    "checkpoint",
+                    "is required (--checkpoint DIR, or --model-repository DIR)",
+                ))
+            }
+            (Some(_), Some(_)) => {
+                return Err(invalid(
+                    "model_repository",
+                    "conflicts with checkpoint: serve one checkpoint or a repository",
+                ))
+            }
+            _ => {}
+        }
+        if !(self.repository_poll_s.is_finite()
+            && (0.0..=86_400.0).contains(&self.repository_poll_s))
+        {
+            return Err(invalid(
+                "repository_poll_s",
+                format!("{} is not in [0, 86400] seconds", self.repository_poll_s),
+            ));
         }
         Ok(())
     }

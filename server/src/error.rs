@@ -67,6 +67,14 @@ pub enum ServeError {
         /// Why it is not open.
         reason: Gone,
     },
+    /// No model of that name is served (NOT_FOUND, field `model`).
+    #[error("model: no model named {name:?} is served (served: {})", served.join(", "))]
+    NoSuchModel {
+        /// The name asked for (already checked: at most 128 characters).
+        name: String,
+        /// The names served.
+        served: Vec<String>,
+    },
     /// `StartEpisode` with an id that is open (ALREADY_EXISTS).
     #[error("episode_id: {0} is already open")]
     AlreadyExists(String),
@@ -109,7 +117,7 @@ impl ServeError {
         match self {
             ServeError::Invalid { .. } => Code::InvalidArgument,
             ServeError::TooLarge { .. } => Code::OutOfRange,
-            ServeError::NotFound { .. } => Code::NotFound,
+            ServeError::NotFound { .. } | ServeError::NoSuchModel { .. } => Code::NotFound,
             ServeError::AlreadyExists(_) => Code::AlreadyExists,
             ServeError::Busy(_) => Code::FailedPrecondition,
             ServeError::Exhausted { .. } => Code::ResourceExhausted,
@@ -127,6 +135,7 @@ impl ServeError {
             ServeError::NotFound { .. } | ServeError::AlreadyExists(_) | ServeError::Busy(_) => {
                 "episode_id"
             }
+            ServeError::NoSuchModel { .. } => "model",
             ServeError::Exhausted { field, .. } => field,
             ServeError::Deadline(_) => "budget_ms",
             ServeError::Unauthenticated => "authorization",

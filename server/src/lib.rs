@@ -13,6 +13,7 @@ pub mod layer;
 pub mod metrics;
 pub mod model;
 pub mod proto;
+pub mod repository;
 pub mod server;
 pub mod service;
 pub mod sessions;

@@ -1,4 +1,6 @@
 //! Prometheus metrics. Base units (seconds), low-cardinality labels (never an episode id).
+//! Series of the planner threads carry `model`, the served model's name (`network` then tells the
+//! prior from the VQ-VAE).
 //! Served as Prometheus text at `GET /metrics` on the metrics port ([`serve_metrics`]). Where one
 //! planner thread's view matters (its load, its passes, its margin) the series carry `thread`
 //! (its index, `0`..`planner_threads`); everything else is the whole server's.
@@ -9,29 +11,31 @@
 //! | `lmap_request_duration_seconds` | histogram | `rpc` | wall time of every gRPC call (streams: whole stream) |
 //! | `lmap_act_duration_seconds` | histogram | `outcome` (`ok`, `error`, `cancelled`) | Act latency as the handler sees it (unary and stream; `cancelled`: the client went away first) |
 //! | `lmap_stream_messages_total` | counter | `kind` (`start`, `act`, `end`, `empty`), `code` | ActStream messages by kind and status |
-//! | `lmap_act_queue_seconds` | histogram | | arrival of an Act to the start of its search |
-//! | `lmap_act_search_seconds` | histogram | | search time of a decision |
-//! | `lmap_decision_iterations` | histogram | | MCTS iterations per decision |
-//! | `lmap_decisions_total` | counter | `rerooted`, `budget_cut` | decisions delivered |
+//! | `lmap_act_queue_seconds` | histogram | `model` | arrival of an Act to the start of its search |
+//! | `lmap_act_search_seconds` | histogram | `model` | search time of a decision |
+//! | `lmap_decision_iterations` | histogram | `model` | MCTS iterations per decision |
+//! | `lmap_decisions_total` | counter | `model`, `rerooted`, `budget_cut` | decisions delivered |
 //! | `lmap_tree_nodes` | histogram | | tree nodes at the end of a decision |
 //! | `lmap_tree_reused_nodes` | histogram | | nodes carried over by re-rooting |
 //! | `lmap_tree_nodes_total` | gauge | | nodes of all episodes' trees |
 //! | `lmap_budget_slack_seconds` | histogram | | hard deadline minus answer time (negative: late) |
-//! | `lmap_deadline_overruns_total` | counter | `outcome` (`cut`: best-so-far at the hard deadline, `late`: answered after it, `no_decision`: DEADLINE_EXCEEDED) | deadline overruns |
-//! | `lmap_search_fallbacks_total` | counter | | decisions whose tree could not answer before the deadline, answered from the prior's most likely code without search (`SearchStats.prior_fallback`) |
-//! | `lmap_deadline_margin_seconds` | gauge | `thread` | current learned safety margin (each thread learns its own) |
-//! | `lmap_model_forward_seconds` | histogram | `model` (`prior`, `vqvae`), `kind` | one merged forward pass |
-//! | `lmap_model_batch_rows` | histogram | `model`, `kind`, `thread` | rows of a merged forward pass |
-//! | `lmap_model_batch_requests` | histogram | `model`, `kind` | searches merged into one forward pass |
-//! | `lmap_model_errors_total` | counter | `model`, `kind` | failed forward passes |
-//! | `lmap_active_searches` | gauge | `thread` | decisions in progress on a planner thread |
+//! | `lmap_deadline_overruns_total` | counter | `model`, `outcome` (`cut`: best-so-far at the hard deadline, `late`: answered after it, `no_decision`: DEADLINE_EXCEEDED) | deadline overruns |
+//! | `lmap_search_fallbacks_total` | counter | `model` | decisions whose tree could not answer before the deadline, answered from the prior's most likely code without search (`SearchStats.prior_fallback`) |
+//! | `lmap_deadline_margin_seconds` | gauge | `model`, `thread` | current learned safety margin (each thread learns its own) |
+//! | `lmap_model_forward_seconds` | histogram | `model`, `network` (`prior`, `vqvae`), `kind` | one merged forward pass |
+//! | `lmap_model_batch_rows` | histogram | `model`, `network`, `kind`, `thread` | rows of a merged forward pass |
+//! | `lmap_model_batch_requests` | histogram | `model`, `network`, `kind` | searches merged into one forward pass |
+//! | `lmap_model_errors_total` | counter | `model`, `network`, `kind` | failed forward passes |
+//! | `lmap_active_searches` | gauge | `model`, `thread` | decisions in progress on a planner thread |
 //! | `lmap_cancelled_total` | counter | `stage` (`queued`, `search`) | Acts whose caller went away |
 //! | `lmap_panics_total` | counter | `where` (`search`, `model`) | caught panics |
 //! | `lmap_executor_restarts_total` | counter | | planner-loop restarts (of any thread) |
 //! | `lmap_sessions_active` | gauge | | open episodes |
 //! | `lmap_sessions_started_total` | counter | | episodes opened |
 //! | `lmap_sessions_closed_total` | counter | `reason` (`ended`, `expired`, `evicted`) | episodes closed |
-//! | `lmap_build_info` | gauge (1) | `version`, `model_digest` | what is served |
+//! | `lmap_build_info` | gauge | `version`, `model_digest` | what is served: 1 for each model version taking new episodes, 0 once replaced |
+//! | `lmap_model_info` | gauge | `model`, `version`, `digest` | 1 while that version of the model takes new episodes, 0 once a reload replaced it (or its folder went away); its open episodes finish on it |
+//! | `lmap_model_loads_total` | counter | `model`, `outcome` (`loaded`, `refused`) | versions a model-repository rescan loaded, or refused (failed to load or warm up; the served version goes on serving) |
 //! | `lmap_ready` | gauge | | 1 while health is SERVING (every planner thread warm), else 0 |
 //! | `lmap_sessions_max` | gauge | | the open-episode limit (`--max-sessions`) |
 //! | `lmap_tree_nodes_max` | gauge | | the node limit of all trees (`--global-max-nodes`) |
@@ -89,6 +93,8 @@ pub const CONNECTIONS_OPEN: &str = "lmap_connections_open";
 pub const CONNECTIONS_MAX: &str = "lmap_connections_max";
 pub const CONNECTIONS_DROPPED: &str = "lmap_connections_dropped_total";
 pub const ACCEPT_ERRORS: &str = "lmap_accept_errors_total";
+pub const MODEL_INFO: &str = "lmap_model_info";
+pub const MODEL_LOADS: &str = "lmap_model_loads_total";
 
 /// Latency buckets, seconds: 50 µs to ~100 s, geometric ×1.5 (finer around 10–200 ms budgets).
 pub fn latency_buckets() -> Vec<f64> {
@@ -185,24 +191,34 @@ fn describe() {
     metrics::gauge!(TREE_NODES_TOTAL).set(0.0);
     metrics::gauge!(CONNECTIONS_OPEN).set(0.0);
     metrics::counter!(EXECUTOR_RESTARTS).absolute(0);
-    metrics::counter!(FALLBACKS).absolute(0);
     for place in ["search", "model"] {
         metrics::counter!(PANICS, "where" => place).absolute(0);
-    }
-    for outcome in ["cut", "late", "no_decision"] {
-        metrics::counter!(DEADLINE_OVERRUNS, "outcome" => outcome).absolute(0);
     }
     for stage in ["queued", "search"] {
         metrics::counter!(CANCELLED, "stage" => stage).absolute(0);
     }
-    // So that `increase()` sees the first failed forward pass too (the executor's labels).
-    for (model, kind) in [
+}
+
+/// Starts the series of a served model's rare events at 0 (so that `increase()` sees its first
+/// fallback, overrun or failed forward pass too), under the executor's labels.
+pub fn register_model(model: &str) {
+    let model = model.to_string();
+    metrics::counter!(FALLBACKS, "model" => model.clone()).absolute(0);
+    for outcome in ["loaded", "refused"] {
+        metrics::counter!(MODEL_LOADS, "model" => model.clone(), "outcome" => outcome).absolute(0);
+    }
+    for outcome in ["cut", "late", "no_decision"] {
+        metrics::counter!(DEADLINE_OVERRUNS, "model" => model.clone(), "outcome" => outcome)
+            .absolute(0);
+    }
+    for (network, kind) in [
         ("prior", "code_probs"),
         ("prior", "outcome_probs"),
         ("vqvae", "decode_one"),
         ("vqvae", "decode_two"),
     ] {
-        metrics::counter!(MODEL_ERRORS, "model" => model, "kind" => kind).absolute(0);
+        metrics::counter!(MODEL_ERRORS, "model" => model.clone(), "network" => network, "kind" => kind)
+            .absolute(0);
     }
 }
 

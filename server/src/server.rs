@@ -15,10 +15,11 @@ use tonic::transport::{Identity, Server, ServerTlsConfig};
 
 use crate::config::ServerConfig;
 use crate::connections::ConnectionLimits;
-use crate::executor::{EvaluatorFactory, ExecState, Executor};
+use crate::executor::{EvaluatorFactory, ExecState};
 use crate::layer::CountLayer;
 use crate::metrics as m;
 use crate::proto::{self, planner_server::PlannerServer};
+use crate::repository::{Models, ServedModel};
 use crate::service::{Core, ModelIdentity, ObsNormalizer, PlannerService};
 use crate::sessions::{SessionLimits, Sessions};
 use lmap_planner::{Evaluator, ModelSpec};
@@ -73,6 +74,21 @@ impl Backend {
         dir: &Path,
         exec: &crate::config::ExecutorConfig,
     ) -> Result<Backend, ServerError> {
+        let name = dir
+            .canonicalize()
+            .unwrap_or_else(|_| dir.to_path_buf())
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "default".into());
+        Self::load(dir, &name, exec)
+    }
+
+    /// As [`Backend::from_checkpoint_with`], served under `name`.
+    pub fn load(
+        dir: &Path,
+        name: &str,
+        exec: &crate::config::ExecutorConfig,
+    ) -> Result<Backend, ServerError> {
         use lmap_models::inference::InferenceOptions;
         use lmap_models::precision::{self, CpuBf16, PrecisionSetting};
         use lmap_models::Checkpoint;
@@ -105,10 +121,7 @@ impl Backend {
             macro_len: man.shape.macro_len,
             codebook_size: man.model.codebook_size,
         };
-        let name = dir
-            .file_name()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| man.env.env_id.clone());
+        let name = name.to_string();
         let threads = exec.intra_op_threads.max(1) as usize;
         let options = InferenceOptions::default();
         // libtorch's thread count is a per-thread setting: measure where it is the planner's.
@@ -202,19 +215,26 @@ impl Running {
         self.core.sessions.expire_idle()
     }
 
-    /// Waits until the planner thread is warm (or failed).
+    /// Waits until every served model's planner threads are warm (or one failed).
     pub async fn ready(&self) -> ExecState {
-        let mut rx = self.core.executor.state();
-        loop {
-            let s = rx.borrow().clone();
-            if s != ExecState::Starting {
-                return s;
-            }
-            if rx.changed().await.is_err() {
-                return rx.borrow().clone();
-            }
+        all_ready(self.core.models.all()).await
+    }
+
+    /// The models taking new episodes.
+    pub fn models(&self) -> Vec<Arc<ServedModel>> {
+        self.core.models.all()
+    }
+}
+
+/// Ready once every model is, else the first failure.
+async fn all_ready(models: Vec<Arc<ServedModel>>) -> ExecState {
+    for m in models {
+        let s = m.ready().await;
+        if s != ExecState::Ready {
+            return s;
         }
     }
+    ExecState::Ready
 }
 
 /// Binds `cfg.listen` and spawns the server on the current runtime; it stops on
@@ -230,9 +250,21 @@ pub async fn spawn_on(
     backend: Backend,
     listener: TcpListener,
 ) -> Result<Running, ServerError> {
+    let name = backend.identity.name.clone();
+    let model = ServedModel::start(&name, "1", backend, &cfg.executor);
+    spawn_models(cfg, vec![model], listener).await
+}
+
+/// Serves several models (each by its name; see [`crate::repository`]) on a bound listener.
+/// With `cfg.model_repository` set, the repository is watched for new versions.
+pub async fn spawn_models(
+    cfg: ServerConfig,
+    models: Vec<Arc<ServedModel>>,
+    listener: TcpListener,
+) -> Result<Running, ServerError> {
     let addr = listener.local_addr()?;
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let core = build_core(cfg, backend);
+    let core = build_core(cfg, models);
     let c = core.clone();
     let join = tokio::spawn(async move {
         run(c, listener, async {
@@ -248,7 +280,7 @@ pub async fn spawn_on(
     })
 }
 
-fn build_core(cfg: ServerConfig, backend: Backend) -> Arc<Core> {
+fn build_core(cfg: ServerConfig, models: Vec<Arc<ServedModel>>) -> Arc<Core> {
     let l = &cfg.limits;
     let sessions = Sessions::new(SessionLimits {
         max_sessions: l.max_sessions as usize,
@@ -260,20 +292,11 @@ fn build_core(cfg: ServerConfig, backend: Backend) -> Arc<Core> {
     planner.max_nodes = planner.max_nodes.min(l.max_tree_nodes);
     let mut cfg = cfg;
     cfg.planner = planner;
-    let executor = Executor::start(backend.factory, backend.spec, cfg.executor.clone());
-    metrics::gauge!(m::BUILD_INFO, "version" => env!("CARGO_PKG_VERSION"), "model_digest" => backend.identity.digest.clone()).set(1.0);
     // Limits as gauges, so that alerts compare usage with them instead of copies of the flags.
     metrics::gauge!(m::SESSIONS_MAX).set(cfg.limits.max_sessions as f64);
     metrics::gauge!(m::TREE_NODES_MAX).set(cfg.limits.global_max_nodes as f64);
     metrics::gauge!(m::READY).set(0.0);
-    Arc::new(Core::new(
-        cfg,
-        backend.spec,
-        backend.identity,
-        backend.normalizer,
-        sessions,
-        executor,
-    ))
+    Arc::new(Core::new(cfg, Arc::new(Models::new(models)), sessions))
 }
 
 /// Serves on `listener` until `shutdown` resolves, then drains and returns.
@@ -292,34 +315,27 @@ pub async fn run(
         .await;
     {
         let reporter = reporter.clone();
-        let mut state = core.executor.state();
+        let models = core.models.all();
         tokio::spawn(async move {
-            loop {
-                let s = state.borrow().clone();
-                match s {
-                    ExecState::Ready => {
-                        reporter
-                            .set_service_status(
-                                proto::SERVICE_NAME,
-                                tonic_health::ServingStatus::Serving,
-                            )
-                            .await;
-                        reporter
-                            .set_service_status("", tonic_health::ServingStatus::Serving)
-                            .await;
-                        metrics::gauge!(m::READY).set(1.0);
-                        tracing::info!("planner ready: health SERVING");
-                        return;
-                    }
-                    ExecState::Failed(e) => {
-                        tracing::error!(error = %e, "planner failed; health stays NOT_SERVING");
-                        return;
-                    }
-                    ExecState::Starting => {}
+            match all_ready(models).await {
+                ExecState::Ready => {
+                    reporter
+                        .set_service_status(
+                            proto::SERVICE_NAME,
+                            tonic_health::ServingStatus::Serving,
+                        )
+                        .await;
+                    reporter
+                        .set_service_status("", tonic_health::ServingStatus::Serving)
+                        .await;
+                    metrics::gauge!(m::READY).set(1.0);
+                    tracing::info!("planner ready: health SERVING");
                 }
-                if state.changed().await.is_err() {
-                    return;
+                ExecState::Failed(e) => {
+                    tracing::error!(error = %e, "planner failed; health stays NOT_SERVING");
                 }
+                // A model's planner threads went away before they were warm (shutdown).
+                ExecState::Starting => {}
             }
         });
     }
@@ -333,6 +349,18 @@ pub async fn run(
                 core.sessions.expire_idle();
             }
         })
+    };
+    let watcher = match &cfg.model_repository {
+        Some(root) if cfg.repository_poll_s > 0.0 => {
+            let every = Duration::from_secs_f64(cfg.repository_poll_s);
+            Some(tokio::spawn(crate::repository::watch(
+                core.models.clone(),
+                root.clone(),
+                every,
+                cfg.executor.clone(),
+            )))
+        }
+        _ => None,
     };
     let limit = cfg.limits.max_message_bytes as usize;
     let planner = PlannerServer::new(PlannerService::new(core.clone()))
@@ -419,8 +447,11 @@ pub async fn run(
         }
     };
     reaper.abort();
+    if let Some(w) = watcher {
+        w.abort();
+    }
     let c = core.clone();
-    let _ = tokio::task::spawn_blocking(move || c.executor.shutdown()).await;
+    let _ = tokio::task::spawn_blocking(move || c.models.shutdown()).await;
     tracing::info!(open_episodes = core.sessions.len(), "server stopped");
     result
 }

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use crate::error::{Gone, ServeError};
 use crate::executor::Placement;
 use crate::metrics as m;
+use crate::repository::ServedModel;
 use lmap_planner::{EpisodeSearch, PlannerConfig};
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -53,6 +54,8 @@ pub struct Session {
     pub settings: PlannerConfig,
     /// Its planner thread, for as long as the session lives.
     pub placement: Placement,
+    /// The model (version) it plans with, to its end.
+    pub model: Arc<ServedModel>,
     inner: Mutex<Inner>,
     total_nodes: Arc<AtomicI64>,
 }
@@ -194,6 +197,8 @@ pub struct NewSession {
     pub search: EpisodeSearch,
     /// Its planner thread.
     pub placement: Placement,
+    /// Its model.
+    pub model: Arc<ServedModel>,
 }
 
 impl Sessions {
@@ -255,6 +260,7 @@ impl Sessions {
             default_budget_ms: n.default_budget_ms,
             settings: n.settings,
             placement: n.placement,
+            model: n.model,
             inner: Mutex::new(Inner {
                 search: Some(n.search),
                 decisions: 0,

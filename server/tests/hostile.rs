@@ -96,7 +96,7 @@ async fn a_hostile_client_leaves_the_server_correct_and_fully_accounted() {
                     vec![c.act(act_req(&id, vec![0.5; 400_000])).await.map(|_| ())]
                 } else if op < 90 {
                     vec![c
-                        .get_model_info(proto::GetModelInfoRequest {})
+                        .get_model_info(proto::GetModelInfoRequest::default())
                         .await
                         .map(|_| ())]
                 } else {

@@ -80,8 +80,10 @@ async fn episodes_are_spread_over_the_threads_and_each_keeps_its_own() {
     for thread in ["0", "1"] {
         let passes = metric_sum(&text, "lmap_model_batch_rows_count", &[("thread", thread)]);
         assert!(passes > 0.0, "no passes of thread {thread} in\n{text}");
+        let label = format!("thread=\"{thread}\"");
         assert!(
-            text.contains(&format!("lmap_active_searches{{thread=\"{thread}\"}}")),
+            text.lines()
+                .any(|l| l.starts_with("lmap_active_searches{") && l.contains(&label)),
             "{text}"
         );
     }

@@ -16,7 +16,7 @@ async fn model_info_reports_sizes_defaults_and_limits() {
     let mut t = start(test_config()).await;
     let info = t
         .client
-        .get_model_info(proto::GetModelInfoRequest {})
+        .get_model_info(proto::GetModelInfoRequest::default())
         .await
         .unwrap()
         .into_inner();
@@ -421,7 +421,7 @@ async fn the_bearer_token_guards_the_planner_but_not_health() {
     let mut t = start(cfg).await;
     let e = t
         .client
-        .get_model_info(proto::GetModelInfoRequest {})
+        .get_model_info(proto::GetModelInfoRequest::default())
         .await
         .unwrap_err();
     assert_status(&e, Code::Unauthenticated, "authorization", None);

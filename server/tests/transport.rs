@@ -178,7 +178,7 @@ async fn metadata_over_the_limit_is_resource_exhausted_named_and_counted() {
     let before = count();
     for size in [20_000usize, 100_000] {
         let mut c = t.client.clone();
-        let mut req = tonic::Request::new(proto::GetModelInfoRequest {});
+        let mut req = tonic::Request::new(proto::GetModelInfoRequest::default());
         req.metadata_mut()
             .insert("x-big", "a".repeat(size).parse().unwrap());
         let s = c.get_model_info(req).await.unwrap_err();
@@ -188,7 +188,7 @@ async fn metadata_over_the_limit_is_resource_exhausted_named_and_counted() {
     assert_eq!(count() - before, 2.0);
     // Ordinary metadata still passes.
     let mut c = t.client.clone();
-    let mut req = tonic::Request::new(proto::GetModelInfoRequest {});
+    let mut req = tonic::Request::new(proto::GetModelInfoRequest::default());
     req.metadata_mut()
         .insert("x-small", "a".repeat(1000).parse().unwrap());
     c.get_model_info(req).await.unwrap();
@@ -223,7 +223,7 @@ async fn slow_loris_connections_are_closed_and_real_clients_get_through() {
         let attempt = tokio::time::timeout(Duration::from_secs(2), async {
             let ch = channel(addr).await.ok()?;
             proto::planner_client::PlannerClient::new(ch)
-                .get_model_info(proto::GetModelInfoRequest {})
+                .get_model_info(proto::GetModelInfoRequest::default())
                 .await
                 .ok()
         })
@@ -372,7 +372,7 @@ async fn the_advertised_candidate_limit_is_the_accepted_one() {
     let t = start(test_config()).await;
     let mut c = t.client.clone();
     let info = c
-        .get_model_info(proto::GetModelInfoRequest {})
+        .get_model_info(proto::GetModelInfoRequest::default())
         .await
         .unwrap()
         .into_inner();

@@ -7,11 +7,13 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class GetModelInfoRequest(_message.Message):
-    __slots__ = ()
-    def __init__(self) -> None: ...
+    __slots__ = ("model",)
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    def __init__(self, model: _Optional[str] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("env_id", "obs_dim", "act_dim", "macro_len", "codebook_size", "model_digest", "model_name", "planner_defaults", "limits", "server_version", "precision", "precision_reason")
+    __slots__ = ("env_id", "obs_dim", "act_dim", "macro_len", "codebook_size", "model_digest", "model_name", "planner_defaults", "limits", "server_version", "precision", "precision_reason", "model_version", "models")
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     OBS_DIM_FIELD_NUMBER: _ClassVar[int]
     ACT_DIM_FIELD_NUMBER: _ClassVar[int]
@@ -24,6 +26,8 @@ class ModelInfo(_message.Message):
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
     PRECISION_REASON_FIELD_NUMBER: _ClassVar[int]
+    MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    MODELS_FIELD_NUMBER: _ClassVar[int]
     env_id: str
     obs_dim: int
     act_dim: int
@@ -36,7 +40,9 @@ class ModelInfo(_message.Message):
     server_version: str
     precision: str
     precision_reason: str
-    def __init__(self, env_id: _Optional[str] = ..., obs_dim: _Optional[int] = ..., act_dim: _Optional[int] = ..., macro_len: _Optional[int] = ..., codebook_size: _Optional[int] = ..., model_digest: _Optional[str] = ..., model_name: _Optional[str] = ..., planner_defaults: _Optional[_Union[PlannerSettings, _Mapping]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., server_version: _Optional[str] = ..., precision: _Optional[str] = ..., precision_reason: _Optional[str] = ...) -> None: ...
+    model_version: str
+    models: _containers.RepeatedCompositeFieldContainer[ModelInfo]
+    def __init__(self, env_id: _Optional[str] = ..., obs_dim: _Optional[int] = ..., act_dim: _Optional[int] = ..., macro_len: _Optional[int] = ..., codebook_size: _Optional[int] = ..., model_digest: _Optional[str] = ..., model_name: _Optional[str] = ..., planner_defaults: _Optional[_Union[PlannerSettings, _Mapping]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., server_version: _Optional[str] = ..., precision: _Optional[str] = ..., precision_reason: _Optional[str] = ..., model_version: _Optional[str] = ..., models: _Optional[_Iterable[_Union[ModelInfo, _Mapping]]] = ...) -> None: ...
 
 class PlannerSettings(_message.Message):
     __slots__ = ("root_candidates", "root_keep_ratio", "outcome_samples", "codes_per_state", "keep_ratio", "depth", "iterations", "exploration", "widening_alpha", "widening_epsilon", "leaf_parallelism", "selection", "compat", "widening", "parallel_expansion", "no_search", "tree_discount", "reroot_tolerance")
@@ -107,28 +113,34 @@ class Limits(_message.Message):
     def __init__(self, min_budget_ms: _Optional[int] = ..., max_budget_ms: _Optional[int] = ..., default_budget_ms: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_depth: _Optional[int] = ..., max_root_candidates: _Optional[int] = ..., max_sessions: _Optional[int] = ..., max_tree_nodes: _Optional[int] = ..., max_episode_id_len: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., session_idle_ttl_s: _Optional[int] = ..., max_metadata_bytes: _Optional[int] = ...) -> None: ...
 
 class StartEpisodeRequest(_message.Message):
-    __slots__ = ("episode_id", "seed", "default_budget_ms", "overrides")
+    __slots__ = ("episode_id", "seed", "default_budget_ms", "overrides", "model")
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_BUDGET_MS_FIELD_NUMBER: _ClassVar[int]
     OVERRIDES_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     episode_id: str
     seed: int
     default_budget_ms: int
     overrides: PlannerSettings
-    def __init__(self, episode_id: _Optional[str] = ..., seed: _Optional[int] = ..., default_budget_ms: _Optional[int] = ..., overrides: _Optional[_Union[PlannerSettings, _Mapping]] = ...) -> None: ...
+    model: str
+    def __init__(self, episode_id: _Optional[str] = ..., seed: _Optional[int] = ..., default_budget_ms: _Optional[int] = ..., overrides: _Optional[_Union[PlannerSettings, _Mapping]] = ..., model: _Optional[str] = ...) -> None: ...
 
 class StartEpisodeResponse(_message.Message):
-    __slots__ = ("episode_id", "seed", "default_budget_ms", "settings")
+    __slots__ = ("episode_id", "seed", "default_budget_ms", "settings", "model", "model_version")
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_BUDGET_MS_FIELD_NUMBER: _ClassVar[int]
     SETTINGS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
     episode_id: str
     seed: int
     default_budget_ms: int
     settings: PlannerSettings
-    def __init__(self, episode_id: _Optional[str] = ..., seed: _Optional[int] = ..., default_budget_ms: _Optional[int] = ..., settings: _Optional[_Union[PlannerSettings, _Mapping]] = ...) -> None: ...
+    model: str
+    model_version: str
+    def __init__(self, episode_id: _Optional[str] = ..., seed: _Optional[int] = ..., default_budget_ms: _Optional[int] = ..., settings: _Optional[_Union[PlannerSettings, _Mapping]] = ..., model: _Optional[str] = ..., model_version: _Optional[str] = ...) -> None: ...
 
 class ActRequest(_message.Message):
     __slots__ = ("episode_id", "observation", "budget_ms", "max_iterations", "execute_actions")

@@ -128,6 +128,7 @@ async fn run_episodes(
             seed: Some(i as u64),
             default_budget_ms: None,
             overrides: load.overrides.clone(),
+            model: String::new(),
         })
         .await?;
         ids.push(id);

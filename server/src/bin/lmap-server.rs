@@ -1,4 +1,4 @@
-//! lmap-server: serves an L-MAP checkpoint over gRPC (`lmap.v1.Planner`, `grpc.health.v1`,
+//! lmap-server: serves an L-MAP checkpoint, or a repository of them, over gRPC (`lmap.v1.Planner`, `grpc.health.v1`,
 //! reflection) with Prometheus metrics on a separate port. `lmap-server --help` lists every
 //! option; config = TOML file < `LMAP_*` environment < flags.
 
@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Parser;
 use lmap_server::config::{Args, LogFormat, ServerConfig};
+use lmap_server::repository::{self, ServedModel};
 use lmap_server::server::{self, Backend};
 use tracing_subscriber::EnvFilter;
 
@@ -42,20 +43,36 @@ fn shutdown_signal() -> anyhow::Result<impl std::future::Future<Output = ()>> {
 async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
     let shutdown = shutdown_signal()?;
     tokio::pin!(shutdown);
-    let dir = cfg.checkpoint.clone().context("checkpoint is required")?;
     tracing::info!(config = ?cfg, "effective configuration");
-    let backend = Backend::from_checkpoint_with(&dir, &cfg.executor)?;
-    tracing::info!(
-        env_id = %backend.identity.env_id,
-        digest = %backend.identity.digest,
-        obs_dim = backend.spec.obs_dim,
-        act_dim = backend.spec.act_dim,
-        macro_len = backend.spec.macro_len,
-        codebook_size = backend.spec.codebook_size,
-        precision = %backend.identity.precision,
-        precision_reason = backend.identity.precision_reason.as_str(),
-        "checkpoint loaded"
-    );
+    let models = match (&cfg.checkpoint, &cfg.model_repository) {
+        (Some(dir), _) => {
+            let backend = Backend::from_checkpoint_with(dir, &cfg.executor)?;
+            tracing::info!(
+                model = %backend.identity.name,
+                env_id = %backend.identity.env_id,
+                digest = %backend.identity.digest,
+                obs_dim = backend.spec.obs_dim,
+                act_dim = backend.spec.act_dim,
+                macro_len = backend.spec.macro_len,
+                codebook_size = backend.spec.codebook_size,
+                precision = %backend.identity.precision,
+                precision_reason = backend.identity.precision_reason.as_str(),
+                "checkpoint loaded"
+            );
+            let name = backend.identity.name.clone();
+            vec![ServedModel::start(&name, "1", backend, &cfg.executor)]
+        }
+        (None, Some(root)) => {
+            tokio::select! {
+                r = repository::load_all(root, &cfg.executor) => r?,
+                () = &mut shutdown => {
+                    tracing::info!("stopping while loading the model repository");
+                    return Ok(());
+                }
+            }
+        }
+        (None, None) => anyhow::bail!("checkpoint or model_repository is required"),
+    };
     if cfg.metrics {
         let handle = lmap_server::metrics::install().context("installing the metrics recorder")?;
         let l = lmap_server::metrics::bind(cfg.metrics_listen)
@@ -73,7 +90,7 @@ async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
         auth = cfg.auth_token.is_some(),
         "gRPC listening"
     );
-    let running = server::spawn_on(cfg, backend, listener).await?;
+    let running = server::spawn_models(cfg, models, listener).await?;
     tokio::select! {
         state = running.ready() => {
             tracing::info!(state = ?state, "planner thread");

@@ -588,6 +588,7 @@ impl Shared {
                     seed: Some(t.rng.random()),
                     default_budget_ms: None,
                     overrides: None,
+                    model: String::new(),
                 };
                 match kind {
                     Bad::StartBadSettings => req.overrides = Some(bad_settings(&mut t.rng, lim)),
@@ -651,6 +652,7 @@ impl Shared {
                 seed: Some(t.rng.random()),
                 default_budget_ms: None,
                 overrides: None,
+                model: String::new(),
             };
             let r = self.timed(c.start_episode(req)).await.0.map(|_| ());
             let failed = r.is_err();
@@ -1310,7 +1312,7 @@ async fn soak(args: Args) -> anyhow::Result<Report> {
         .with_context(|| format!("connecting to {addr}"))?;
     let mut client = PlannerClient::new(ch).max_decoding_message_size(64 << 20);
     let info = client
-        .get_model_info(proto::GetModelInfoRequest {})
+        .get_model_info(proto::GetModelInfoRequest::default())
         .await?
         .into_inner();
     let limits = info.limits.context("ModelInfo without limits")?;

@@ -17,19 +17,21 @@ pub struct MarginLearner {
     floor: Duration,
     recent: VecDeque<Duration>,
     current: Duration,
-    /// The `thread` label of the margin's gauge.
+    /// The `model` and `thread` labels of the margin's gauge.
+    model: String,
     thread: String,
 }
 
 impl MarginLearner {
-    /// A learner with the floor `min_margin_ms` for the planner thread `thread`; until it is
-    /// seeded or learns, the margin is the floor plus 1 ms.
-    pub fn new(min_margin_ms: f64, thread: String) -> Self {
+    /// A learner with the floor `min_margin_ms` for the planner thread `thread` of `model`;
+    /// until it is seeded or learns, the margin is the floor plus 1 ms.
+    pub fn new(min_margin_ms: f64, model: String, thread: String) -> Self {
         let floor = Duration::from_secs_f64(min_margin_ms.max(0.0) / 1e3);
         MarginLearner {
             floor,
             recent: VecDeque::new(),
             current: floor + Duration::from_millis(1),
+            model,
             thread,
         }
     }
@@ -64,7 +66,7 @@ impl MarginLearner {
             .copied()
             .unwrap_or_default();
         self.current = self.floor + p99;
-        metrics::gauge!(m::DEADLINE_MARGIN, "thread" => self.thread.clone())
+        metrics::gauge!(m::DEADLINE_MARGIN, "model" => self.model.clone(), "thread" => self.thread.clone())
             .set(self.current.as_secs_f64());
     }
 }
@@ -77,7 +79,7 @@ mod tests {
 
     #[test]
     fn the_margin_is_the_floor_plus_the_p99_of_the_recent_overshoots() {
-        let mut l = MarginLearner::new(0.5, "0".into());
+        let mut l = MarginLearner::new(0.5, "m".into(), "0".into());
         assert_eq!(l.current(), MS / 2 + MS);
         l.seed(3 * MS);
         assert_eq!(l.current(), MS / 2 + 6 * MS);
@@ -90,7 +92,7 @@ mod tests {
 
     #[test]
     fn old_overshoots_leave_the_window() {
-        let mut l = MarginLearner::new(0.0, "0".into());
+        let mut l = MarginLearner::new(0.0, "m".into(), "0".into());
         l.record(1000 * MS);
         for _ in 0..WINDOW {
             l.record(2 * MS);

@@ -218,6 +218,18 @@ impl Executor {
         cfg: ExecutorConfig,
         clock: Arc<dyn Clock>,
     ) -> Executor {
+        Self::start_model("default", factory, spec, cfg, clock)
+    }
+
+    /// The planner threads of the served model `model` (the `model` label of their metrics).
+    pub fn start_model(
+        model: &str,
+        factory: EvaluatorFactory,
+        spec: ModelSpec,
+        cfg: ExecutorConfig,
+        clock: Arc<dyn Clock>,
+    ) -> Executor {
+        crate::metrics::register_model(model);
         let n = cfg.planner_threads.max(1) as usize;
         let (states, state) = States::new(n);
         let mut queues = Vec::with_capacity(n);
@@ -226,13 +238,14 @@ impl Executor {
             let (tx, rx) = mpsc::sync_channel(cfg.queue_capacity.max(1) as usize);
             queues.push(tx);
             let (factory, cfg, clock) = (factory.clone(), cfg.clone(), clock.clone());
+            let model = model.to_string();
             let state = Reporter {
                 states: states.clone(),
                 thread: i,
             };
             let spawned = std::thread::Builder::new()
                 .name(format!("lmap-planner-{i}"))
-                .spawn(move || thread::thread_main(i, factory, spec, cfg, rx, state, clock));
+                .spawn(move || thread::thread_main(model, i, factory, spec, cfg, rx, state, clock));
             match spawned {
                 Ok(h) => threads.push(h),
                 Err(e) => {

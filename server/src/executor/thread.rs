@@ -38,7 +38,11 @@ use crate::error::ServeError;
 use crate::metrics as m;
 
 /// The body of planner thread number `thread`.
+// The served model and thread labels, the model, the config, the queue and the clock are all
+// the thread's own: bundling them would only rename them.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn thread_main(
+    model: String,
     thread: usize,
     factory: EvaluatorFactory,
     spec: ModelSpec,
@@ -49,7 +53,7 @@ pub(super) fn thread_main(
 ) {
     let mut first = true;
     let label = thread.to_string();
-    let mut margins = MarginLearner::new(cfg.min_margin_ms, label.clone());
+    let mut margins = MarginLearner::new(cfg.min_margin_ms, model.clone(), label.clone());
     loop {
         let built = catch_unwind(AssertUnwindSafe(|| factory(thread)));
         let mut evaluator = match built {
@@ -81,6 +85,7 @@ pub(super) fn thread_main(
             costs: RowCosts::default(),
             loop_secs: None,
             thread: label.clone(),
+            model: model.clone(),
             recent_loops: Default::default(),
         };
         match catch_unwind(AssertUnwindSafe(|| lp.run(&rx, evaluator.as_mut()))) {
@@ -180,7 +185,7 @@ fn kind_label(k: RequestKind) -> &'static str {
     }
 }
 
-fn model_label(k: RequestKind) -> &'static str {
+fn network_label(k: RequestKind) -> &'static str {
     match k {
         RequestKind::CodeProbs | RequestKind::OutcomeProbs => "prior",
         RequestKind::DecodeOne | RequestKind::DecodeTwo => "vqvae",
@@ -206,6 +211,8 @@ struct Loop<'a> {
     loop_secs: Option<f64>,
     /// The `thread` label of this thread's metrics.
     thread: String,
+    /// The `model` label of this thread's metrics: the served model's name.
+    model: String,
     /// The last [`LOOP_WINDOW`] loops' times, seconds: a fallback must come before the slow
     /// loops too, so it is judged at their 90th percentile.
     recent_loops: std::collections::VecDeque<f64>,
@@ -282,7 +289,7 @@ impl Loop<'_> {
                     }
                 }
             }
-            metrics::gauge!(m::ACTIVE_SEARCHES, "thread" => self.thread.clone())
+            metrics::gauge!(m::ACTIVE_SEARCHES, "model" => self.model.clone(), "thread" => self.thread.clone())
                 .set(self.active.len() as f64);
             self.sweep();
             if !self.active.is_empty() {
@@ -342,7 +349,7 @@ impl Loop<'_> {
         }
         let now = self.clock.now();
         let arrived = h.job().map_or(now, |j| j.arrived);
-        metrics::histogram!(m::QUEUE_SECONDS)
+        metrics::histogram!(m::QUEUE_SECONDS, "model" => self.model.clone())
             .record(now.saturating_duration_since(arrived).as_secs_f64());
         // The margin never takes more than half of the call's budget.
         let deadline = h.deadline();
@@ -404,7 +411,7 @@ impl Loop<'_> {
                         self.done(h, d, Cut::Deadline);
                     }
                     None => {
-                        metrics::counter!(m::DEADLINE_OVERRUNS, "outcome" => "no_decision")
+                        metrics::counter!(m::DEADLINE_OVERRUNS, "model" => self.model.clone(), "outcome" => "no_decision")
                             .increment(1);
                         let ms = h
                             .job()
@@ -486,7 +493,7 @@ impl Loop<'_> {
         // Answers and failures, removed from `active` from the highest index down.
         let mut finished: Vec<(usize, Answer)> = Vec::new();
         for i in fall_back {
-            metrics::counter!(m::FALLBACKS).increment(1);
+            metrics::counter!(m::FALLBACKS, "model" => self.model.clone()).increment(1);
             match self.active[i].fall_back() {
                 Step::Pending(r) => self.active[i].pending = Some(r),
                 Step::Done(d) => finished.push((i, Ok((d, Cut::No)))),
@@ -537,9 +544,9 @@ impl Loop<'_> {
             self.margins.record(o);
         }
         if hard_cut {
-            metrics::counter!(m::DEADLINE_OVERRUNS, "outcome" => "cut").increment(1);
+            metrics::counter!(m::DEADLINE_OVERRUNS, "model" => self.model.clone(), "outcome" => "cut").increment(1);
         } else if now > hard {
-            metrics::counter!(m::DEADLINE_OVERRUNS, "outcome" => "late").increment(1);
+            metrics::counter!(m::DEADLINE_OVERRUNS, "model" => self.model.clone(), "outcome" => "late").increment(1);
         }
         let slack = if hard >= now {
             hard.duration_since(now).as_secs_f64()
@@ -548,12 +555,14 @@ impl Loop<'_> {
         };
         metrics::histogram!(m::BUDGET_SLACK).record(slack);
         let s = &d.stats;
-        metrics::histogram!(m::ITERATIONS).record(s.iterations as f64);
+        metrics::histogram!(m::ITERATIONS, "model" => self.model.clone())
+            .record(s.iterations as f64);
         metrics::histogram!(m::TREE_NODES).record(s.nodes as f64);
         metrics::histogram!(m::REUSED_NODES).record(s.reused_nodes as f64);
-        metrics::counter!(m::DECISIONS, "rerooted" => if s.rerooted { "true" } else { "false" }, "budget_cut" => if s.budget_cut { "true" } else { "false" }).increment(1);
+        metrics::counter!(m::DECISIONS, "model" => self.model.clone(), "rerooted" => if s.rerooted { "true" } else { "false" }, "budget_cut" => if s.budget_cut { "true" } else { "false" }).increment(1);
         if let Some(out) = h.finish(d, cut != Cut::No, hard_cut, now) {
-            metrics::histogram!(m::SEARCH_SECONDS).record(out.search.as_secs_f64());
+            metrics::histogram!(m::SEARCH_SECONDS, "model" => self.model.clone())
+                .record(out.search.as_secs_f64());
         }
     }
 
@@ -666,12 +675,12 @@ impl Loop<'_> {
         let r = catch_unwind(AssertUnwindSafe(|| ev.evaluate(&merged)));
         let secs = self.clock.now().saturating_duration_since(t).as_secs_f64();
         self.costs.record(kind, secs, total);
-        let (model, kl) = (model_label(kind), kind_label(kind));
-        metrics::histogram!(m::FORWARD_SECONDS, "model" => model, "kind" => kl).record(secs);
-        let thread = self.thread.clone();
-        metrics::histogram!(m::BATCH_ROWS, "model" => model, "kind" => kl, "thread" => thread)
+        let (network, kl) = (network_label(kind), kind_label(kind));
+        let (model, thread) = (self.model.clone(), self.thread.clone());
+        metrics::histogram!(m::FORWARD_SECONDS, "model" => model.clone(), "network" => network, "kind" => kl).record(secs);
+        metrics::histogram!(m::BATCH_ROWS, "model" => model.clone(), "network" => network, "kind" => kl, "thread" => thread)
             .record(total as f64);
-        metrics::histogram!(m::BATCH_REQUESTS, "model" => model, "kind" => kl)
+        metrics::histogram!(m::BATCH_REQUESTS, "model" => model.clone(), "network" => network, "kind" => kl)
             .record(parts.len() as f64);
         tracing::trace!(
             kind = kl,
@@ -683,7 +692,7 @@ impl Loop<'_> {
         match r {
             Ok(Ok(resp)) => Ok(resp),
             Ok(Err(e)) => {
-                metrics::counter!(m::MODEL_ERRORS, "model" => model, "kind" => kl).increment(1);
+                metrics::counter!(m::MODEL_ERRORS, "model" => model, "network" => network, "kind" => kl).increment(1);
                 Err(ServeError::Internal(e.to_string()))
             }
             Err(p) => {

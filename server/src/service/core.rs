@@ -13,9 +13,10 @@ use tokio::sync::oneshot;
 use super::settings::{apply_overrides, settings_of};
 use crate::config::ServerConfig;
 use crate::error::{code_label, ServeError};
-use crate::executor::{ActJob, ActOutcome, Executor};
+use crate::executor::{ActJob, ActOutcome};
 use crate::metrics as m;
 use crate::proto;
+use crate::repository::{Models, ServedModel};
 use crate::sessions::{NewSession, SearchSlot, Sessions};
 use lmap_planner::{EpisodeSearch, ModelSpec};
 
@@ -55,35 +56,23 @@ impl ObsNormalizer {
 /// Shared state of all handlers.
 pub struct Core {
     pub(crate) cfg: ServerConfig,
-    pub(crate) spec: ModelSpec,
-    pub(crate) identity: ModelIdentity,
-    pub(crate) normalizer: Option<ObsNormalizer>,
+    /// The models taking new episodes (an episode keeps its own to its end).
+    pub(crate) models: Arc<Models>,
     pub(crate) sessions: Sessions,
-    pub(crate) executor: Executor,
     pub(crate) draining: AtomicBool,
     token: Option<Vec<u8>>,
 }
 
 impl Core {
-    pub(crate) fn new(
-        cfg: ServerConfig,
-        spec: ModelSpec,
-        identity: ModelIdentity,
-        normalizer: Option<ObsNormalizer>,
-        sessions: Sessions,
-        executor: Executor,
-    ) -> Core {
+    pub(crate) fn new(cfg: ServerConfig, models: Arc<Models>, sessions: Sessions) -> Core {
         let token = cfg
             .auth_token
             .as_ref()
             .map(|t| format!("Bearer {}", t.expose()).into_bytes());
         Core {
             cfg,
-            spec,
-            identity,
-            normalizer,
+            models,
             sessions,
-            executor,
             draining: AtomicBool::new(false),
             token,
         }
@@ -126,16 +115,43 @@ pub fn validate_episode_id(id: &str, max_len: usize) -> Result<(), ServeError> {
 }
 
 impl Core {
-    pub(super) fn model_info(&self) -> proto::ModelInfo {
+    /// `GetModelInfo`: the named model, or the only one; with no name while several are
+    /// served, the server's own fields and every model in `models`.
+    pub(super) fn model_info(
+        &self,
+        req: proto::GetModelInfoRequest,
+    ) -> Result<proto::ModelInfo, ServeError> {
+        let all = self.models.all();
+        if req.model.is_empty() && all.len() != 1 {
+            let mut info = self.server_info(None);
+            info.models = all.iter().map(|m| self.server_info(Some(m))).collect();
+            return Ok(info);
+        }
+        let model = self.models.get(&req.model)?;
+        let mut info = self.server_info(Some(&model));
+        if req.model.is_empty() {
+            info.models = vec![info.clone()];
+        }
+        Ok(info)
+    }
+
+    /// The server's limits and defaults, with a model's identity and sizes where one is given.
+    fn server_info(&self, model: Option<&ServedModel>) -> proto::ModelInfo {
         let l = &self.cfg.limits;
+        let spec = model.map(|m| m.spec);
+        let id = model.map(|m| &m.identity);
+        let text = |f: fn(&ModelIdentity) -> &String| id.map(|i| f(i).clone()).unwrap_or_default();
+        let size = |f: fn(&ModelSpec) -> usize| spec.map_or(0, |s| f(&s) as u32);
         proto::ModelInfo {
-            env_id: self.identity.env_id.clone(),
-            obs_dim: self.spec.obs_dim as u32,
-            act_dim: self.spec.act_dim as u32,
-            macro_len: self.spec.macro_len as u32,
-            codebook_size: self.spec.codebook_size as u32,
-            model_digest: self.identity.digest.clone(),
-            model_name: self.identity.name.clone(),
+            env_id: text(|i| &i.env_id),
+            obs_dim: size(|s| s.obs_dim),
+            act_dim: size(|s| s.act_dim),
+            macro_len: size(|s| s.macro_len),
+            codebook_size: size(|s| s.codebook_size),
+            model_digest: text(|i| &i.digest),
+            model_name: model.map(|m| m.name.clone()).unwrap_or_default(),
+            model_version: model.map(|m| m.version.clone()).unwrap_or_default(),
+            models: Vec::new(),
             planner_defaults: Some(settings_of(&self.cfg.planner)),
             limits: Some(proto::Limits {
                 min_budget_ms: l.min_budget_ms,
@@ -144,7 +160,9 @@ impl Core {
                 max_iterations: l.max_iterations,
                 max_depth: l.max_depth,
                 // The planner also bounds candidates by the codebook: advertise what is accepted.
-                max_root_candidates: l.max_root_candidates.min(self.spec.codebook_size as u32),
+                max_root_candidates: spec.map_or(l.max_root_candidates, |s| {
+                    l.max_root_candidates.min(s.codebook_size as u32)
+                }),
                 max_sessions: l.max_sessions,
                 max_tree_nodes: l.max_tree_nodes,
                 max_episode_id_len: l.max_episode_id_len,
@@ -153,8 +171,8 @@ impl Core {
                 max_metadata_bytes: l.max_metadata_bytes,
             }),
             server_version: format!("lmap-server/{}", env!("CARGO_PKG_VERSION")),
-            precision: self.identity.precision.clone(),
-            precision_reason: self.identity.precision_reason.clone(),
+            precision: text(|i| &i.precision),
+            precision_reason: text(|i| &i.precision_reason),
         }
     }
 
@@ -182,6 +200,7 @@ impl Core {
             validate_episode_id(&req.episode_id, self.cfg.limits.max_episode_id_len as usize)?;
             req.episode_id
         };
+        let model = self.models.get(&req.model)?;
         let budget = match req.default_budget_ms {
             Some(v) => self.check_budget("default_budget_ms", v)?,
             None => self.cfg.limits.default_budget_ms,
@@ -190,10 +209,10 @@ impl Core {
             &self.cfg.planner,
             &req.overrides.unwrap_or_default(),
             &self.cfg,
-            &self.spec,
+            &model.spec,
         )?;
         let seed = req.seed.unwrap_or_else(rand::random::<u64>);
-        let search = EpisodeSearch::new(self.spec, settings.clone(), seed)?;
+        let search = EpisodeSearch::new(model.spec, settings.clone(), seed)?;
         let wire = settings_of(&settings);
         let s = self.sessions.open(NewSession {
             id: id.clone(),
@@ -201,7 +220,8 @@ impl Core {
             default_budget_ms: budget,
             settings,
             search,
-            placement: self.executor.place(),
+            placement: model.executor.place(),
+            model: model.clone(),
         })?;
         tracing::Span::current().record("episode_id", s.id.as_str());
         Ok(proto::StartEpisodeResponse {
@@ -209,6 +229,8 @@ impl Core {
             seed,
             default_budget_ms: budget,
             settings: Some(wire),
+            model: model.name.clone(),
+            model_version: model.version.clone(),
         })
     }
 
@@ -257,7 +279,9 @@ impl Core {
     ) -> Result<proto::ActResponse, ServeError> {
         let l = &self.cfg.limits;
         validate_episode_id(&req.episode_id, l.max_episode_id_len as usize)?;
-        let o = self.spec.obs_dim;
+        let session = self.sessions.get(&req.episode_id)?;
+        let model = session.model.clone();
+        let o = model.spec.obs_dim;
         if req.observation.len() != o {
             return Err(ServeError::invalid(
                 "observation",
@@ -281,7 +305,7 @@ impl Core {
                 ));
             }
         }
-        let ml = self.spec.macro_len as u32;
+        let ml = model.spec.macro_len as u32;
         let execute_next = match req.execute_actions {
             Some(v) if v == 0 || v > ml => {
                 return Err(ServeError::invalid(
@@ -292,7 +316,7 @@ impl Core {
             Some(v) => v as usize,
             None => 1,
         };
-        let obs = match &self.normalizer {
+        let obs = match &model.normalizer {
             Some(n) => n.apply(&req.observation),
             None => req.observation,
         };
@@ -302,7 +326,6 @@ impl Core {
                 format!("value {i} is not finite after normalization"),
             ));
         }
-        let session = self.sessions.get(&req.episode_id)?;
         let budget_ms = req.budget_ms.unwrap_or(session.default_budget_ms);
         let mut budget = Duration::from_millis(budget_ms as u64)
             .min(Duration::from_millis(l.max_budget_ms as u64));
@@ -326,7 +349,7 @@ impl Core {
             reply: tx,
             span: span.clone(),
         };
-        if let Err((job, e)) = self.executor.submit(&session.placement, job) {
+        if let Err((job, e)) = model.executor.submit(&session.placement, job) {
             session.restore(job.search);
             return Err(e);
         }

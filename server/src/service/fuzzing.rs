@@ -4,7 +4,7 @@
 //!
 //! [`request_validation`] decodes the input as a request message (prost, as tonic would) and
 //! runs it through the same [`Core`] methods the gRPC handlers call, on a core whose executor
-//! has no planner thread ([`Executor::stopped`]): an Act that passes every check reaches the
+//! has no planner thread ([`crate::executor::Executor::stopped`]): an Act that passes every check reaches the
 //! hand-off to the planner thread and comes back UNAVAILABLE ("the planner thread is not
 //! running"), which is how this module tells an accepted Act from a rejected one.
 //!
@@ -22,6 +22,7 @@
 //! encoded message.
 
 use std::future::Future;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use prost::Message;
@@ -32,8 +33,8 @@ use super::grpc::{parse_grpc_timeout, timeout_unit};
 use super::settings::{apply_overrides, settings_of, SETTINGS};
 use crate::config::ServerConfig;
 use crate::error::{ServeError, FIELD_KEY};
-use crate::executor::Executor;
 use crate::proto;
+use crate::repository::{Models, ServedModel};
 use crate::sessions::{SessionLimits, Sessions};
 use lmap_planner::ModelSpec;
 
@@ -93,7 +94,13 @@ pub const DRAINING: u8 = 16;
 const ACCEPTED: &str = "server: the planner thread is not running";
 
 /// The fields a StartEpisode rejection may name (besides `overrides.<setting>`).
-const START_FIELDS: &[&str] = &["episode_id", "default_budget_ms", "overrides", "server"];
+const START_FIELDS: &[&str] = &[
+    "episode_id",
+    "default_budget_ms",
+    "overrides",
+    "model",
+    "server",
+];
 /// The fields an Act rejection may name.
 const ACT_FIELDS: &[&str] = &[
     "episode_id",
@@ -157,14 +164,8 @@ fn core(first: u8) -> Core {
         precision: "f32".into(),
         precision_reason: "fuzz".into(),
     };
-    let core = Core::new(
-        cfg,
-        SPEC,
-        identity,
-        normalizer,
-        sessions,
-        Executor::stopped(),
-    );
+    let model = ServedModel::stopped("fuzz", SPEC, identity, normalizer);
+    let core = Core::new(cfg, Arc::new(Models::new(vec![model])), sessions);
     if first & DRAINING != 0 {
         core.draining
             .store(true, std::sync::atomic::Ordering::Relaxed);
@@ -219,7 +220,7 @@ fn start(core: &Core, req: proto::StartEpisodeRequest) {
         &core.cfg.planner,
         &req.overrides.clone().unwrap_or_default(),
         &core.cfg,
-        &core.spec,
+        &SPEC,
     );
     match core.start_episode(req.clone()) {
         Err(e) => {
@@ -259,7 +260,7 @@ fn start(core: &Core, req: proto::StartEpisodeRequest) {
 
 fn settings(core: &Core, overrides: proto::PlannerSettings) {
     let base = &core.cfg.planner;
-    match apply_overrides(base, &overrides, &core.cfg, &core.spec) {
+    match apply_overrides(base, &overrides, &core.cfg, &SPEC) {
         Err(e) => {
             let field = rejected(&e, &["overrides"]);
             // The same through the handler (not draining: then it answers `server` first).
@@ -276,7 +277,7 @@ fn settings(core: &Core, overrides: proto::PlannerSettings) {
             }
         }
         Ok(c) => {
-            c.validate(&core.spec)
+            c.validate(&SPEC)
                 .expect("accepted overrides give a config the planner accepts");
             // The server's settings with the set fields replaced (protobuf merge semantics).
             let mut want = settings_of(base);
@@ -287,7 +288,7 @@ fn settings(core: &Core, overrides: proto::PlannerSettings) {
                 want,
                 "the overrides are not what was applied"
             );
-            let again = apply_overrides(base, &settings_of(&c), &core.cfg, &core.spec);
+            let again = apply_overrides(base, &settings_of(&c), &core.cfg, &SPEC);
             assert_eq!(
                 again.as_ref(),
                 Ok(&c),
@@ -295,6 +296,11 @@ fn settings(core: &Core, overrides: proto::PlannerSettings) {
             );
         }
     }
+}
+
+/// The fuzz model's normalizer.
+fn normalizer_of(core: &Core) -> Option<ObsNormalizer> {
+    core.models.all()[0].normalizer.clone()
 }
 
 /// Which fields of an Act an independent reading of the limits finds invalid.
@@ -311,7 +317,7 @@ fn invalid_act_fields(core: &Core, req: &proto::ActRequest, open: bool) -> Vec<&
     }
     let obs_ok = req.observation.len() == SPEC.obs_dim
         && req.observation.iter().all(|x| x.is_finite())
-        && match &core.normalizer {
+        && match &normalizer_of(core) {
             Some(n) => req
                 .observation
                 .iter()
@@ -429,6 +435,8 @@ pub fn seeds() -> Vec<(String, Vec<u8>)> {
             exploration: Some(1.5),
             ..Default::default()
         }),
+        // The only model: the committed seeds predate the field.
+        model: String::new(),
     };
     let bad_settings = proto::PlannerSettings {
         root_candidates: Some(0),

@@ -116,7 +116,7 @@ impl Planner for PlannerService {
         let span = tracing::info_span!("GetModelInfo");
         let _e = span.enter();
         self.core.check_auth(request.metadata())?;
-        Ok(Response::new(self.core.model_info()))
+        Ok(Response::new(self.core.model_info(request.into_inner())?))
     }
 
     async fn start_episode(

@@ -191,6 +191,7 @@ pub fn start_req(id: &str, seed: u64) -> proto::StartEpisodeRequest {
         seed: Some(seed),
         default_budget_ms: None,
         overrides: None,
+        model: String::new(),
     }
 }
 
