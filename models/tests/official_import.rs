@@ -13,10 +13,21 @@ use tch::{Device, Kind, Tensor};
 
 const TOL: f64 = 1e-4;
 
+/// The committed fixture, or another one made by its generator (`LMAP_OFFICIAL_FIXTURE=DIR`,
+/// e.g. at the paper's sizes, too large to commit).
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/official")
-        .join(name)
+    match std::env::var_os("LMAP_OFFICIAL_FIXTURE") {
+        Some(dir) => PathBuf::from(dir),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/official"),
+    }
+    .join(name)
+}
+
+/// The sizes the generator recorded in fixture.json.
+fn size(key: &str) -> usize {
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture("fixture.json")).unwrap()).unwrap();
+    info["sizes"][key].as_u64().unwrap() as usize
 }
 
 fn stats() -> Normalizer {
@@ -75,8 +86,15 @@ fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
 
 fn close(what: &str, got: &Tensor, want: &Tensor) -> f64 {
     let d = max_diff(got, want);
-    eprintln!("{what}: max |lmap - official| = {d:.3e}");
-    assert!(d <= TOL, "{what}: max abs difference {d} > {TOL}");
+    let scale = want.abs().max().to_kind(Kind::Double).double_value(&[]);
+    eprintln!("{what}: max |lmap - official| = {d:.3e} (max |official| = {scale:.3e})");
+    // The committed fixture: 1e-4 absolute. Another one (the paper's width, whose activations
+    // reach the hundreds): 1e-4 relative to the largest official value.
+    let tol = match std::env::var_os("LMAP_OFFICIAL_FIXTURE") {
+        Some(_) => TOL * scale.max(1.0),
+        None => TOL,
+    };
+    assert!(d <= tol, "{what}: max abs difference {d} > {tol}");
     d
 }
 
@@ -95,7 +113,7 @@ fn imported_networks_reproduce_the_official_outputs() {
     );
     assert_eq!(
         (m.model.width, m.model.codebook_size, m.model.code_dim),
-        (32, 16, 24)
+        (size("E"), size("K"), size("code_dim"))
     );
     assert_eq!(m.import.as_ref().unwrap().planner_compat, "official");
     let out = outputs();
