@@ -175,8 +175,8 @@ pub struct ImportRecord {
     pub position_rows: usize,
     /// Where the normalisation statistics came from (the dataset, or a statistics file).
     pub normalization_source: String,
-    /// The planner's search setting that reproduces the official search: serve this checkpoint
-    /// with `compat = official` (the server's config or a request's overrides).
+    /// The planner's search setting that reproduces the official search; the server makes it
+    /// this checkpoint's default (a request's overrides can still choose another).
     pub planner_compat: String,
 }
 

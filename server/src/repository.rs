@@ -35,7 +35,7 @@ use crate::executor::{ExecState, Executor};
 use crate::metrics as m;
 use crate::server::{Backend, ServerError};
 use crate::service::{ModelIdentity, ObsNormalizer};
-use lmap_planner::{Clock, ModelSpec, SystemClock};
+use lmap_planner::{Clock, Compat, ModelSpec, PlannerConfig, SystemClock};
 
 /// The longest model name.
 pub const MAX_MODEL_NAME_LEN: usize = 128;
@@ -52,6 +52,8 @@ pub struct ServedModel {
     pub identity: ModelIdentity,
     /// Raw → normalized observations (None: observations are used as they are).
     pub normalizer: Option<ObsNormalizer>,
+    /// The search behaviour its episodes get unless they override it (None: the server's).
+    pub default_compat: Option<Compat>,
     /// Its planner threads.
     pub executor: Executor,
 }
@@ -93,6 +95,7 @@ impl ServedModel {
             spec: backend.spec,
             identity: backend.identity,
             normalizer: backend.normalizer,
+            default_compat: backend.default_compat,
             executor,
         })
     }
@@ -110,8 +113,19 @@ impl ServedModel {
             spec,
             identity,
             normalizer,
+            default_compat: None,
             executor: Executor::stopped(),
         })
+    }
+
+    /// The planner settings of its episodes before their overrides: the server's, with the
+    /// model's default search behaviour.
+    pub fn planner(&self, server: &PlannerConfig) -> PlannerConfig {
+        let mut p = server.clone();
+        if let Some(c) = self.default_compat {
+            p.compat = c;
+        }
+        p
     }
 
     /// Waits until every planner thread is warm (Ready) or one failed.

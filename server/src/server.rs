@@ -22,7 +22,7 @@ use crate::proto::{self, planner_server::PlannerServer};
 use crate::repository::{Models, ServedModel};
 use crate::service::{Core, ModelIdentity, ObsNormalizer, PlannerService};
 use crate::sessions::{SessionLimits, Sessions};
-use lmap_planner::{Evaluator, ModelSpec};
+use lmap_planner::{Compat, Evaluator, ModelSpec};
 
 /// What the server serves: model sizes, identity, normalizer, and how to build the evaluator
 /// (on the planner thread).
@@ -35,6 +35,9 @@ pub struct Backend {
     pub normalizer: Option<ObsNormalizer>,
     /// Builds the evaluator on the planner thread.
     pub factory: EvaluatorFactory,
+    /// The search behaviour the checkpoint asks for by default (an imported official checkpoint:
+    /// `compat = official`, its manifest's `import.planner_compat`); None: the server's.
+    pub default_compat: Option<Compat>,
 }
 
 /// Failure to start or run the server.
@@ -122,6 +125,19 @@ impl Backend {
             codebook_size: man.model.codebook_size,
         };
         let name = name.to_string();
+        let default_compat = match man.import.as_ref().map(|i| i.planner_compat.as_str()) {
+            None => None,
+            Some("official") => Some(Compat::Official),
+            Some("lmap") => Some(Compat::Lmap),
+            Some(other) => {
+                return Err(ServerError::Checkpoint {
+                    path: dir.display().to_string(),
+                    message: format!(
+                        "manifest import.planner_compat: {other:?} is not \"official\" or \"lmap\""
+                    ),
+                })
+            }
+        };
         let threads = exec.intra_op_threads.max(1) as usize;
         let options = InferenceOptions::default();
         // libtorch's thread count is a per-thread setting: measure where it is the planner's.
@@ -170,6 +186,7 @@ impl Backend {
             identity,
             normalizer: Some(normalizer),
             factory,
+            default_compat,
         })
     }
 }

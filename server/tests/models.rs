@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use common::*;
 use lmap_planner::fake::{RandomWorld, WorldEvaluator};
-use lmap_planner::{Evaluator, ModelSpec};
+use lmap_planner::{Compat, Evaluator, ModelSpec};
 use lmap_server::proto;
 use lmap_server::repository::ServedModel;
 use lmap_server::server::{self, Backend};
@@ -23,7 +23,8 @@ const WIDE: ModelSpec = ModelSpec {
     codebook_size: 16,
 };
 
-fn world_backend(name: &str, spec: ModelSpec) -> Backend {
+/// `compat`: what the checkpoint's manifest asks for (an imported official one: official).
+fn world_backend(name: &str, spec: ModelSpec, compat: Option<Compat>) -> Backend {
     Backend {
         spec,
         identity: ModelIdentity {
@@ -37,6 +38,7 @@ fn world_backend(name: &str, spec: ModelSpec) -> Backend {
         factory: Arc::new(move |_| {
             Ok(Box::new(WorldEvaluator::new(RandomWorld::new(spec, 5))) as Box<dyn Evaluator>)
         }),
+        default_compat: compat,
     }
 }
 
@@ -52,8 +54,18 @@ async fn two_models_in_one_server_each_episode_plans_with_the_one_it_named() {
     let _ = lmap_server::metrics::install();
     let cfg = test_config();
     let models = vec![
-        ServedModel::start("narrow", "1", world_backend("narrow", SPEC), &cfg.executor),
-        ServedModel::start("wide", "7", world_backend("wide", WIDE), &cfg.executor),
+        ServedModel::start(
+            "narrow",
+            "1",
+            world_backend("narrow", SPEC, None),
+            &cfg.executor,
+        ),
+        ServedModel::start(
+            "wide",
+            "7",
+            world_backend("wide", WIDE, Some(Compat::Official)),
+            &cfg.executor,
+        ),
     ];
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let running = server::spawn_models(cfg, models, listener).await.unwrap();
@@ -82,6 +94,10 @@ async fn two_models_in_one_server_each_episode_plans_with_the_one_it_named() {
         .into_inner();
     assert_eq!((wide.env_id.as_str(), wide.act_dim), ("fake/wide", 3));
     assert_eq!(wide.limits.unwrap().max_root_candidates, 16);
+    // An imported official checkpoint's episodes search the official way unless they override it.
+    let compat = |i: &proto::ModelInfo| i.planner_defaults.clone().unwrap().compat.unwrap();
+    assert_eq!(compat(&wide), "official");
+    assert_eq!(compat(&all.models[0]), "lmap");
 
     // Naming is required with two models; unknown and malformed names name the field.
     let e = c.start_episode(start_req("x", 1)).await.unwrap_err();
@@ -114,6 +130,17 @@ async fn two_models_in_one_server_each_episode_plans_with_the_one_it_named() {
         .unwrap()
         .into_inner();
     assert_eq!((w.model.as_str(), w.model_version.as_str()), ("wide", "7"));
+    assert_eq!(w.settings.unwrap().compat.as_deref(), Some("official"));
+    assert_eq!(n.settings.clone().unwrap().compat.as_deref(), Some("lmap"));
+    let overridden = proto::StartEpisodeRequest {
+        overrides: Some(proto::PlannerSettings {
+            compat: Some("lmap".into()),
+            ..Default::default()
+        }),
+        ..start_on("wide", "w2")
+    };
+    let w2 = c.start_episode(overridden).await.unwrap().into_inner();
+    assert_eq!(w2.settings.unwrap().compat.as_deref(), Some("lmap"));
     // Each Act is checked against its own episode's model.
     let a = c.act(act_req("n", obs(0.1))).await.unwrap().into_inner();
     assert_eq!(a.action.len(), 2);

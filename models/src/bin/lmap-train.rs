@@ -58,7 +58,7 @@ enum Command {
         seed: u64,
     },
     /// Import a checkpoint of the official L-MAP code (its `state_*.pt` VQ-VAE and
-    /// `prior_state_*.pt` prior) as an lmap checkpoint directory; serve it with compat = official.
+    /// `prior_state_*.pt` prior) as an lmap checkpoint directory, served with compat = official by default.
     ImportOfficial(ImportArgs),
     /// Internal: the child of [`check_dataset_in_child`]; reads a dataset file as `vqvae` or
     /// `prior` would, prints the error on stdout and exits 1 when it is refused.
@@ -217,7 +217,7 @@ fn import_official(a: ImportArgs) -> Result<()> {
     let m = &loaded.manifest;
     println!(
         "imported {} ({:?} family): O = {}, A = {}, T = {}, width {} × {} heads, layers {}/{}/{}, \
-         K = {}, code dim {}\nwrote {}; serve it with the planner setting compat = official",
+         K = {}, code dim {}\nwrote {}; the server serves it with compat = official by default",
         m.env.env_id,
         family,
         m.shape.obs_dim,

@@ -44,6 +44,15 @@ async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
     let shutdown = shutdown_signal()?;
     tokio::pin!(shutdown);
     tracing::info!(config = ?cfg, "effective configuration");
+    // The recorder first: a model's planner threads start its series when they start.
+    if cfg.metrics {
+        let handle = lmap_server::metrics::install().context("installing the metrics recorder")?;
+        let l = lmap_server::metrics::bind(cfg.metrics_listen)
+            .await
+            .with_context(|| format!("binding metrics on {}", cfg.metrics_listen))?;
+        tracing::info!(addr = %l.local_addr()?, "metrics on http://{}/metrics", l.local_addr()?);
+        tokio::spawn(lmap_server::metrics::serve_metrics(l, handle));
+    }
     let models = match (&cfg.checkpoint, &cfg.model_repository) {
         (Some(dir), _) => {
             let backend = Backend::from_checkpoint_with(dir, &cfg.executor)?;
@@ -73,14 +82,6 @@ async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
         }
         (None, None) => anyhow::bail!("checkpoint or model_repository is required"),
     };
-    if cfg.metrics {
-        let handle = lmap_server::metrics::install().context("installing the metrics recorder")?;
-        let l = lmap_server::metrics::bind(cfg.metrics_listen)
-            .await
-            .with_context(|| format!("binding metrics on {}", cfg.metrics_listen))?;
-        tracing::info!(addr = %l.local_addr()?, "metrics on http://{}/metrics", l.local_addr()?);
-        tokio::spawn(lmap_server::metrics::serve_metrics(l, handle));
-    }
     let listener = tokio::net::TcpListener::bind(cfg.listen)
         .await
         .with_context(|| format!("binding gRPC on {}", cfg.listen))?;

@@ -152,7 +152,10 @@ impl Core {
             model_name: model.map(|m| m.name.clone()).unwrap_or_default(),
             model_version: model.map(|m| m.version.clone()).unwrap_or_default(),
             models: Vec::new(),
-            planner_defaults: Some(settings_of(&self.cfg.planner)),
+            planner_defaults: Some(settings_of(&model.map_or_else(
+                || self.cfg.planner.clone(),
+                |m| m.planner(&self.cfg.planner),
+            ))),
             limits: Some(proto::Limits {
                 min_budget_ms: l.min_budget_ms,
                 max_budget_ms: l.max_budget_ms,
@@ -206,7 +209,7 @@ impl Core {
             None => self.cfg.limits.default_budget_ms,
         };
         let settings = apply_overrides(
-            &self.cfg.planner,
+            &model.planner(&self.cfg.planner),
             &req.overrides.unwrap_or_default(),
             &self.cfg,
             &model.spec,
