@@ -1,5 +1,5 @@
 # The two commands of the README: `make demo` and `make test`. Everything else is a helper.
-.PHONY: setup setup-train setup-test demo test lint rust-test py-test bench
+.PHONY: setup setup-train setup-test demo test lint clippy rust-test py-test bench
 
 PY := .venv/bin/python
 
@@ -25,12 +25,23 @@ test: setup-test lint rust-test py-test
 
 lint:
 	cargo fmt --all -- --check
-	cargo clippy --all-targets -- -D warnings
 	$(PY) -m ruff check client-py tests scripts baselines
 	cd client-py && ../$(PY) -m mypy
 
+# Clippy runs inside the test build: clippy-driver as the workspace crates' compiler lints them
+# (the lints of `cargo clippy --all-targets -- -D warnings`) and compiles them, so the dependency
+# graph is compiled once instead of once for clippy's check and once for the tests (6 minutes on
+# this machine kind). CLIPPY_ARGS is how cargo-clippy itself hands its arguments to the driver.
+CLIPPY_BUILD := RUSTC_WORKSPACE_WRAPPER="$$(rustc --print sysroot)/bin/clippy-driver" \
+	CLIPPY_ARGS=-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__
+
 rust-test:
-	cargo test --workspace
+	$(CLIPPY_BUILD) cargo test --workspace --all-targets --no-run
+	$(CLIPPY_BUILD) cargo test --workspace
+
+# Clippy alone (what rust-test also checks).
+clippy:
+	cargo clippy --all-targets -- -D warnings
 
 # The Python suite and the end-to-end tests (they start the real server binary built above).
 py-test:
