@@ -9,6 +9,9 @@
 # suite exercises (the training extra and Ray), so that CI skips none of it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# Large downloads (torch's CUDA stack is 2.7 GB) on a link that drops: retry, and resume a cut
+# download instead of failing (pip < 25 ignores PIP_RESUME_RETRIES).
+export PIP_RETRIES=10 PIP_TIMEOUT=60 PIP_RESUME_RETRIES=20
 
 want_train=0 want_ray=0
 for arg in "$@"; do
