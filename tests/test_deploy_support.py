@@ -94,10 +94,19 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+# Checkpoints trained in this test session, by seed: training is deterministic, so a later module gets a copy.
+_TRAINED: dict[int, Path] = {}
+
+
 def make_checkpoint(directory: Path, seed: int = 0) -> Path:
-    """A small point-mass checkpoint in directory/pointmass (another seed: other weights, another digest)."""
+    """A small point-mass checkpoint in directory/pointmass (another seed: other weights, another digest); each
+    caller gets its own copy of the one trained per seed and session."""
+    ck = directory / "pointmass"
+    if seed in _TRAINED and (_TRAINED[seed] / "manifest.json").is_file():
+        shutil.copytree(_TRAINED[seed], ck)
+        return ck
     train = binary("LMAP_TRAIN_BIN", "lmap-train", "lmap-models")
-    data, ck = directory / "data.hdf5", directory / "pointmass"
+    data = directory / "data.hdf5"
     seeded = ["--seed", str(seed)] if seed else []
     for args in (["synth", "--out", str(data), "--steps", "3000"],
                  ["vqvae", "--data", str(data), "--env", "synthetic/pointmass", "--out", str(ck),
@@ -105,6 +114,7 @@ def make_checkpoint(directory: Path, seed: int = 0) -> Path:
                  ["prior", "--ckpt", str(ck), "--data", str(data), "--steps", "30", "--batch-size", "64", "--quiet",
                   *seeded]):
         subprocess.run([str(train), *args], cwd=ROOT, check=True, timeout=600, stdout=subprocess.DEVNULL)
+    _TRAINED[seed] = ck
     return ck
 
 
