@@ -204,10 +204,11 @@ impl Models {
     pub fn get(&self, name: &str) -> Result<Arc<ServedModel>, ServeError> {
         let served = read(&self.served);
         if name.is_empty() {
-            return match served.len() {
-                1 => Ok(served.values().next().cloned().expect("one model")),
-                0 => Err(ServeError::Unavailable("no model is served".into())),
-                n => Err(ServeError::invalid(
+            let mut all = served.values();
+            return match (all.next(), served.len()) {
+                (Some(only), 1) => Ok(only.clone()),
+                (None, _) => Err(ServeError::Unavailable("no model is served".into())),
+                (_, n) => Err(ServeError::invalid(
                     "model",
                     format!(
                         "{n} models are served; name one of: {}",
