@@ -37,12 +37,28 @@ def main() -> None:
                         help="lmap-server --precision (default: the server's, auto)")
     parser.add_argument("--server-bin", default=str(ROOT / "target/release/lmap-server"))
     parser.add_argument("--planner", action="append", default=[], metavar="KEY=VALUE",
-                        help="a server-wide planner default (lmap-server --planner), e.g. support_penalty=1")
+                        help="a server-wide planner default (lmap-server --planner); a model's manifest "
+                             "defaults apply over it")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a per-episode override (PlannerSettings field) on every row, e.g. "
+                             "support_penalty=0.3; the row's own settings win")
+    parser.add_argument("--max-iterations", type=int, default=None,
+                        help="cap iterations per decision (with a generous --budget-ms, no decision is cut)")
     args = parser.parse_args()
     rows = args.rows.split(",")
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
         parser.error(f"--rows: unknown {unknown}, expected a subset of {list(ROWS)}")
+
+    extra = {}
+    for kv in args.set:
+        key, sep, raw = kv.partition("=")
+        if not sep:
+            parser.error(f"--set: {kv!r} is not KEY=VALUE")
+        try:
+            extra[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            extra[key] = raw
 
     from lmap_client.client import PlannerClient
     from lmap_client.farm import FarmConfig, evaluate, format_summary, write_outputs
@@ -59,7 +75,8 @@ def main() -> None:
         wait_ready(PlannerClient(address), server, log, timeout_s=120)
         for row in rows:
             cfg = FarmConfig(env_id=env_id, policy="lmap", episodes=args.episodes, workers=args.workers,
-                             seed=args.seed, servers=[address], budget_ms=args.budget_ms, overrides=ROWS[row])
+                             seed=args.seed, servers=[address], budget_ms=args.budget_ms,
+                             max_iterations=args.max_iterations, overrides={**extra, **ROWS[row]})
             result = evaluate(cfg)
             text = format_summary(result.summary)
             print(f"== {args.checkpoint} {row}\n{text}", flush=True)

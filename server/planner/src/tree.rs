@@ -53,6 +53,10 @@ pub(crate) struct ChanceNode {
     pub(crate) n: f64,
     /// Weight of the creation-time statistic (1, or N+1 under compat = official).
     pub(crate) create_weight: f64,
+    /// β times its entry's distance from the data (`support_penalty`): in its creation-time
+    /// `q`, and taken off every value backed up into it, so that the penalty of a code outside
+    /// the data lasts however often the search visits it.
+    pub(crate) penalty: f64,
     /// Pending selections through this node in the current round.
     pub(crate) vl: u32,
     /// A widening of this node is in flight.
@@ -144,8 +148,9 @@ impl Tree {
     }
 
     /// Expands decision node `d` with one chance child per `(entry, q)`, each starting at
-    /// `Q = q, N = create_weight`; records the leaf value (mean q) with backup weight
-    /// `value_weight`. Returns the leaf value.
+    /// `Q = q, N = create_weight` (q already penalized by `support_penalty` β); records the leaf
+    /// value (mean q) with backup weight `value_weight`. Returns the leaf value.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn expand(
         &mut self,
         tables: &TableStore,
@@ -154,6 +159,7 @@ impl Tree {
         children: &[(EntryId, f64)],
         create_weight: f64,
         value_weight: f64,
+        support_penalty: f64,
     ) -> f64 {
         let first = self.chances.len() as u32;
         for &(entry, q) in children {
@@ -167,6 +173,7 @@ impl Tree {
                 q,
                 n: create_weight,
                 create_weight,
+                penalty: support_penalty * tables.e_support[entry as usize] as f64,
                 vl: 0,
                 pending_widen: false,
                 first_child: NONE,
@@ -272,17 +279,23 @@ impl Tree {
 
     /// Backs the leaf value `v` (weight `w`) up from `leaf` along `path` (chance nodes from the
     /// root down): the j-th chance ancestor (j = 1 directly above the leaf) averages in
-    /// `disc^j · v` with weight `w`, where `disc = γ^L`.
+    /// `disc^j · v` with weight `w`, where `disc = γ^L`, less the support penalties of the path
+    /// from it down (its own, and each one below discounted by its distance), so that a penalized
+    /// node's Q stays penalized and a path's penalties add up.
     pub(crate) fn backup(&mut self, leaf: u32, path: &[u32], v: f64, w: f64, disc: f64) {
         let node = &mut self.decisions[leaf as usize];
         node.visit_weight += w;
         node.leaf_weight += w;
         node.leaf_evals += 1;
         let mut g = 1.0;
+        // The discounted penalties of the path's chance nodes below the current one.
+        let mut below = 0.0;
         for &c in path.iter().rev() {
             g *= disc;
             let ch = &mut self.chances[c as usize];
-            ch.q = (ch.q * ch.n + g * v * w) / (ch.n + w);
+            let target = g * v - below - ch.penalty;
+            below = disc * (below + ch.penalty);
+            ch.q = (ch.q * ch.n + target * w) / (ch.n + w);
             ch.n += w;
             let parent = ch.parent as usize;
             let node = &mut self.decisions[parent];

@@ -3,7 +3,7 @@
 //! answer.
 
 use lmap_planner::fake::{FakeDecode, FakeWorld, WorldEvaluator};
-use lmap_planner::{decide, EpisodeSearch, ManualClock, ModelSpec, PlannerConfig};
+use lmap_planner::{decide, EpisodeSearch, ManualClock, ModelSpec, PlannerConfig, SupportMeasure};
 
 const SPEC: ModelSpec = ModelSpec {
     obs_dim: 1,
@@ -15,15 +15,20 @@ const SPEC: ModelSpec = ModelSpec {
 /// Root state 0 lies in the data. Code 0 stays at 0 and earns 0.2 per macro; code 1 leads to
 /// state 2, outside the data, where the decoder (wrongly) promises 1.0 per macro forever. The
 /// decoder reconstructs in-data states exactly and state 2 with an error of 1.0 per dimension,
-/// as a decoder does far from its training data.
+/// as a decoder does far from its training data. The behaviour data took code 1 at state 0 one
+/// time in ten, and the prior knows nothing of state 2 (uniform there).
 struct UntrainedRegion;
 
 impl FakeWorld for UntrainedRegion {
     fn spec(&self) -> ModelSpec {
         SPEC
     }
-    fn code_probs(&self, _s: &[f32]) -> Vec<f32> {
-        vec![0.5, 0.5]
+    fn code_probs(&self, s: &[f32]) -> Vec<f32> {
+        if s[0] > 1.0 {
+            vec![0.5, 0.5]
+        } else {
+            vec![0.9, 0.1]
+        }
     }
     fn outcome_probs(&self, _s: &[f32], _z: u32) -> Vec<f32> {
         vec![1.0, 0.0]
@@ -47,6 +52,10 @@ impl FakeWorld for UntrainedRegion {
 }
 
 fn first_action(support_penalty: f32) -> (f32, f32) {
+    first_action_by(support_penalty, SupportMeasure::Reconstruction)
+}
+
+fn first_action_by(support_penalty: f32, support_measure: SupportMeasure) -> (f32, f32) {
     let config = PlannerConfig {
         root_candidates: 2,
         root_keep_ratio: 1.0,
@@ -56,6 +65,7 @@ fn first_action(support_penalty: f32) -> (f32, f32) {
         depth: 3,
         iterations: 50,
         support_penalty,
+        support_measure,
         ..PlannerConfig::default()
     };
     let mut ev = WorldEvaluator::new(UntrainedRegion);
@@ -75,6 +85,16 @@ fn the_plain_search_follows_the_untrained_regions_promise() {
 fn the_support_aware_search_stays_where_the_model_knows_the_answer() {
     let (action, q) = first_action(1.0);
     assert_eq!(action, 0.0, "code 0 stays in the data");
+    assert!(q < 0.5, "{q}");
+}
+
+#[test]
+fn the_prior_measure_keeps_the_search_on_codes_the_data_took() {
+    assert_eq!(first_action_by(0.0, SupportMeasure::Prior).0, 1.0);
+    // −ln 0.1 − (−ln 0.9) ≈ 2.2 nats between the codes, and 0.69 at every state of the untrained
+    // region: a β of 0.3 outweighs the promise however often code 1 is visited.
+    let (action, q) = first_action_by(0.3, SupportMeasure::Prior);
+    assert_eq!(action, 0.0, "code 0 is what the data did");
     assert!(q < 0.5, "{q}");
 }
 

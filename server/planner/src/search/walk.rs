@@ -103,7 +103,9 @@ impl Walk<'_> {
         };
         let floor = children.iter().map(|c| c.1).fold(f64::INFINITY, f64::min);
         self.ctx.q_floor = self.ctx.q_floor.min(floor);
-        let v = self.tree.expand(self.tables, d, table, &children, cw, vw);
+        let v = self
+            .tree
+            .expand(self.tables, d, table, &children, cw, vw, penalty);
         (v, vw)
     }
 
