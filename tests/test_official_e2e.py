@@ -3,7 +3,7 @@
 The committed fixture (models/tests/fixtures/official: state dicts written by the official model classes at a
 small width, hopper-like sizes) is imported; ``models/tests/official_import.rs`` checks the numerical parity.
 Here the server serves the result: its episodes search the official way (``compat = official``, from the
-manifest's ``import.planner_compat``) unless they override it, and they plan.
+manifest's ``planner`` section) unless they override it, and they plan.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def test_an_imported_official_checkpoint_is_served_with_compat_official(tmp_path
                     "--env", "hopper-medium-replay-v2", "--stats", str(FIXTURE / "stats.json"), "--any-size",
                     "--out", str(out)], cwd=ROOT, check=True, timeout=300, stdout=subprocess.DEVNULL)
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["import"]["planner_compat"] == "official"
+    assert manifest["planner"] == {"compat": "official"}
     srv = Server(out, tmp_path / "server.log", "--planner", "iterations=6")
     try:
         srv.wait_serving()

@@ -128,6 +128,13 @@ pub struct Manifest {
     /// import-official`): where they came from, and the planner setting that reproduces it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub import: Option<crate::official::ImportRecord>,
+    /// The planner settings this model's episodes get by default, over the server's `[planner]`
+    /// section (serialized `PlannerConfig` names, applied by `PlannerConfig::overlay`): what the
+    /// model was validated with, e.g. `{"support_penalty": 3.0, "support_measure": "prior"}`, or
+    /// `{"compat": "official"}` for an imported official checkpoint. A request's overrides
+    /// still win. `lmap-train planner-defaults` writes it.
+    #[serde(default, skip_serializing_if = "serde_json::Map::is_empty")]
+    pub planner: serde_json::Map<String, serde_json::Value>,
 }
 
 impl Manifest {
@@ -154,6 +161,7 @@ impl Manifest {
             prior_validation: None,
             files: BTreeMap::new(),
             import: None,
+            planner: serde_json::Map::new(),
         }
     }
 
@@ -201,7 +209,26 @@ impl Manifest {
                 ));
             }
         }
-        self.normalization.validate(s.obs_dim, s.act_dim)
+        self.normalization.validate(s.obs_dim, s.act_dim)?;
+        self.planner_defaults().map(|_| ())
+    }
+
+    /// The planner settings of this model's episodes over the planner defaults: every key of
+    /// `planner` known and parsing, the result in range for this model. The server applies the
+    /// same keys over its own `[planner]` section; neither check depends on that base.
+    pub fn planner_defaults(&self) -> Result<lmap_planner::PlannerConfig, ModelError> {
+        let spec = lmap_planner::ModelSpec {
+            obs_dim: self.shape.obs_dim,
+            act_dim: self.shape.act_dim,
+            macro_len: self.shape.macro_len,
+            codebook_size: self.model.codebook_size,
+        };
+        let c = lmap_planner::PlannerConfig::default()
+            .overlay(&self.planner)
+            .map_err(|e| ModelError::Checkpoint(format!("planner.{}: {}", e.key, e.reason)))?;
+        c.validate(&spec)
+            .map_err(|e| ModelError::Checkpoint(format!("planner: {e}")))?;
+        Ok(c)
     }
 
     /// Records `dir/name`'s digest, after it was written and before the manifest is.

@@ -175,9 +175,6 @@ pub struct ImportRecord {
     pub position_rows: usize,
     /// Where the normalisation statistics came from (the dataset, or a statistics file).
     pub normalization_source: String,
-    /// The planner's search setting that reproduces the official search; the server makes it
-    /// this checkpoint's default (a request's overrides can still choose another).
-    pub planner_compat: String,
 }
 
 /// How to import.
@@ -763,8 +760,12 @@ pub fn import_official(
         prior_sha256,
         position_rows: sizes.position_rows,
         normalization_source: stats_name,
-        planner_compat: "official".into(),
     });
+    // The search that reproduces the official planner is this checkpoint's default.
+    manifest.planner.insert(
+        "compat".into(),
+        serde_json::Value::String("official".into()),
+    );
     let mut ckpt = Checkpoint::untrained(manifest, Device::Cpu)?;
     copy_named(&mut ckpt.vqvae_vs, &vq_tensors, "", &vq.file, true)?;
     copy_named(&mut ckpt.prior_vs, &prior_tensors, "", &prior.file, true)?;

@@ -115,7 +115,7 @@ fn imported_networks_reproduce_the_official_outputs() {
         (m.model.width, m.model.codebook_size, m.model.code_dim),
         (size("E"), size("K"), size("code_dim"))
     );
-    assert_eq!(m.import.as_ref().unwrap().planner_compat, "official");
+    assert_eq!(m.planner["compat"], "official");
     let out = outputs();
     tch::no_grad(|| {
         // Encoder: the bare encoder on [tokens ; terminal], and the codes of the masked path.

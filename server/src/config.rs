@@ -673,22 +673,9 @@ pub fn apply_planner_sets(
     base: &PlannerConfig,
     sets: &[String],
 ) -> Result<PlannerConfig, ConfigError> {
-    let mut v = serde_json::to_value(base).map_err(|e| invalid("planner", e.to_string()))?;
-    for s in sets {
-        let (k, raw) = s
-            .split_once('=')
-            .ok_or_else(|| invalid("planner", format!("{s:?} is not KEY=VALUE")))?;
-        let (k, raw) = (k.trim(), raw.trim());
-        let obj = v
-            .as_object_mut()
-            .ok_or_else(|| invalid("planner", "not an object"))?;
-        if !obj.contains_key(k) {
-            return Err(invalid(&format!("planner.{k}"), "unknown planner option"));
-        }
-        let val = serde_json::from_str(raw).unwrap_or(serde_json::Value::String(raw.into()));
-        obj.insert(k.to_string(), val);
-    }
-    serde_json::from_value(v).map_err(|e| invalid("planner", e.to_string()))
+    lmap_planner::parse_sets(sets)
+        .and_then(|map| base.overlay(&map))
+        .map_err(|e| invalid(&format!("planner.{}", e.key), e.reason))
 }
 
 #[cfg(test)]

@@ -33,9 +33,9 @@ use crate::config::ExecutorConfig;
 use crate::error::ServeError;
 use crate::executor::{ExecState, Executor};
 use crate::metrics as m;
-use crate::server::{Backend, ServerError};
+use crate::server::{Backend, PlannerDefaults, ServerError};
 use crate::service::{ModelIdentity, ObsNormalizer};
-use lmap_planner::{Clock, Compat, ModelSpec, PlannerConfig, SystemClock};
+use lmap_planner::{Clock, ModelSpec, PlannerConfig, SystemClock};
 
 /// The longest model name.
 pub const MAX_MODEL_NAME_LEN: usize = 128;
@@ -52,8 +52,8 @@ pub struct ServedModel {
     pub identity: ModelIdentity,
     /// Raw → normalized observations (None: observations are used as they are).
     pub normalizer: Option<ObsNormalizer>,
-    /// The search behaviour its episodes get unless they override it (None: the server's).
-    pub default_compat: Option<Compat>,
+    /// The planner settings its episodes get over the server's unless they override them.
+    pub planner_defaults: PlannerDefaults,
     /// Its planner threads.
     pub executor: Executor,
 }
@@ -95,7 +95,7 @@ impl ServedModel {
             spec: backend.spec,
             identity: backend.identity,
             normalizer: backend.normalizer,
-            default_compat: backend.default_compat,
+            planner_defaults: backend.planner_defaults,
             executor,
         })
     }
@@ -113,19 +113,20 @@ impl ServedModel {
             spec,
             identity,
             normalizer,
-            default_compat: None,
+            planner_defaults: PlannerDefaults::new(),
             executor: Executor::stopped(),
         })
     }
 
     /// The planner settings of its episodes before their overrides: the server's, with the
-    /// model's default search behaviour.
+    /// model's defaults over them.
     pub fn planner(&self, server: &PlannerConfig) -> PlannerConfig {
-        let mut p = server.clone();
-        if let Some(c) = self.default_compat {
-            p.compat = c;
-        }
-        p
+        // Loading the manifest refused unknown keys and values that do not parse
+        // (`Manifest::validate`), all that an overlay can fail on whatever its base: this never
+        // falls back.
+        server
+            .overlay(&self.planner_defaults)
+            .unwrap_or_else(|_| server.clone())
     }
 
     /// Waits until every planner thread is warm (Ready) or one failed.

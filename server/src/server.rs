@@ -22,7 +22,7 @@ use crate::proto::{self, planner_server::PlannerServer};
 use crate::repository::{Models, ServedModel};
 use crate::service::{Core, ModelIdentity, ObsNormalizer, PlannerService};
 use crate::sessions::{SessionLimits, Sessions};
-use lmap_planner::{Compat, Evaluator, ModelSpec};
+use lmap_planner::{Evaluator, ModelSpec};
 
 /// What the server serves: model sizes, identity, normalizer, and how to build the evaluator
 /// (on the planner thread).
@@ -35,10 +35,15 @@ pub struct Backend {
     pub normalizer: Option<ObsNormalizer>,
     /// Builds the evaluator on the planner thread.
     pub factory: EvaluatorFactory,
-    /// The search behaviour the checkpoint asks for by default (an imported official checkpoint:
-    /// `compat = official`, its manifest's `import.planner_compat`); None: the server's.
-    pub default_compat: Option<Compat>,
+    /// The planner settings the checkpoint asks for by default, over the server's (its
+    /// manifest's `planner` section: e.g. an imported official checkpoint's `compat = official`,
+    /// a support penalty the model was validated with); empty: the server's.
+    pub planner_defaults: PlannerDefaults,
 }
+
+/// A model's default planner settings: serialized `PlannerConfig` names and values (see
+/// [`lmap_planner::PlannerConfig::overlay`]).
+pub type PlannerDefaults = serde_json::Map<String, serde_json::Value>;
 
 /// Failure to start or run the server.
 #[derive(Debug, thiserror::Error)]
@@ -125,19 +130,9 @@ impl Backend {
             codebook_size: man.model.codebook_size,
         };
         let name = name.to_string();
-        let default_compat = match man.import.as_ref().map(|i| i.planner_compat.as_str()) {
-            None => None,
-            Some("official") => Some(Compat::Official),
-            Some("lmap") => Some(Compat::Lmap),
-            Some(other) => {
-                return Err(ServerError::Checkpoint {
-                    path: dir.display().to_string(),
-                    message: format!(
-                        "manifest import.planner_compat: {other:?} is not \"official\" or \"lmap\""
-                    ),
-                })
-            }
-        };
+        // Checked with the manifest (`Manifest::planner_defaults`), so the overlay in
+        // `ServedModel::planner` cannot fail.
+        let planner_defaults = man.planner.clone();
         let threads = exec.intra_op_threads.max(1) as usize;
         let options = InferenceOptions::default();
         // libtorch's thread count is a per-thread setting: measure where it is the planner's.
@@ -186,7 +181,7 @@ impl Backend {
             identity,
             normalizer: Some(normalizer),
             factory,
-            default_compat,
+            planner_defaults,
         })
     }
 }

@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use common::*;
 use lmap_planner::fake::{RandomWorld, WorldEvaluator};
-use lmap_planner::{Compat, Evaluator, ModelSpec};
+use lmap_planner::{Evaluator, ModelSpec};
 use lmap_server::proto;
 use lmap_server::repository::ServedModel;
 use lmap_server::server::{self, Backend};
@@ -23,8 +23,8 @@ const WIDE: ModelSpec = ModelSpec {
     codebook_size: 16,
 };
 
-/// `compat`: what the checkpoint's manifest asks for (an imported official one: official).
-fn world_backend(name: &str, spec: ModelSpec, compat: Option<Compat>) -> Backend {
+/// `defaults`: the planner settings its manifest asks for (an object of `PlannerConfig` names).
+fn world_backend(name: &str, spec: ModelSpec, defaults: serde_json::Value) -> Backend {
     Backend {
         spec,
         identity: ModelIdentity {
@@ -38,7 +38,7 @@ fn world_backend(name: &str, spec: ModelSpec, compat: Option<Compat>) -> Backend
         factory: Arc::new(move |_| {
             Ok(Box::new(WorldEvaluator::new(RandomWorld::new(spec, 5))) as Box<dyn Evaluator>)
         }),
-        default_compat: compat,
+        planner_defaults: defaults.as_object().unwrap().clone(),
     }
 }
 
@@ -57,13 +57,17 @@ async fn two_models_in_one_server_each_episode_plans_with_the_one_it_named() {
         ServedModel::start(
             "narrow",
             "1",
-            world_backend("narrow", SPEC, None),
+            world_backend("narrow", SPEC, serde_json::json!({})),
             &cfg.executor,
         ),
         ServedModel::start(
             "wide",
             "7",
-            world_backend("wide", WIDE, Some(Compat::Official)),
+            world_backend(
+                "wide",
+                WIDE,
+                serde_json::json!({"compat": "official", "support_penalty": 2.0, "support_measure": "prior"}),
+            ),
             &cfg.executor,
         ),
     ];
@@ -98,6 +102,13 @@ async fn two_models_in_one_server_each_episode_plans_with_the_one_it_named() {
     let compat = |i: &proto::ModelInfo| i.planner_defaults.clone().unwrap().compat.unwrap();
     assert_eq!(compat(&wide), "official");
     assert_eq!(compat(&all.models[0]), "lmap");
+    // A manifest's support penalty is its model's default too, and the other model's stays off.
+    let support = |i: &proto::ModelInfo| {
+        let d = i.planner_defaults.clone().unwrap();
+        (d.support_penalty.unwrap(), d.support_measure.unwrap())
+    };
+    assert_eq!(support(&wide), (2.0, "prior".to_string()));
+    assert_eq!(support(&all.models[0]), (0.0, "reconstruction".to_string()));
 
     // Naming is required with two models; unknown and malformed names name the field.
     let e = c.start_episode(start_req("x", 1)).await.unwrap_err();
@@ -130,17 +141,22 @@ async fn two_models_in_one_server_each_episode_plans_with_the_one_it_named() {
         .unwrap()
         .into_inner();
     assert_eq!((w.model.as_str(), w.model_version.as_str()), ("wide", "7"));
-    assert_eq!(w.settings.unwrap().compat.as_deref(), Some("official"));
+    let ws = w.settings.unwrap();
+    assert_eq!(ws.compat.as_deref(), Some("official"));
+    assert_eq!(ws.support_penalty, Some(2.0));
     assert_eq!(n.settings.clone().unwrap().compat.as_deref(), Some("lmap"));
     let overridden = proto::StartEpisodeRequest {
         overrides: Some(proto::PlannerSettings {
             compat: Some("lmap".into()),
+            support_penalty: Some(0.0),
             ..Default::default()
         }),
         ..start_on("wide", "w2")
     };
     let w2 = c.start_episode(overridden).await.unwrap().into_inner();
-    assert_eq!(w2.settings.unwrap().compat.as_deref(), Some("lmap"));
+    let w2 = w2.settings.unwrap();
+    assert_eq!(w2.compat.as_deref(), Some("lmap"));
+    assert_eq!(w2.support_penalty, Some(0.0));
     // Each Act is checked against its own episode's model.
     let a = c.act(act_req("n", obs(0.1))).await.unwrap().into_inner();
     assert_eq!(a.action.len(), 2);

@@ -60,6 +60,20 @@ enum Command {
     /// Import a checkpoint of the official L-MAP code (its `state_*.pt` VQ-VAE and
     /// `prior_state_*.pt` prior) as an lmap checkpoint directory, served with compat = official by default.
     ImportOfficial(ImportArgs),
+    /// Set the planner settings a checkpoint's episodes get by default (its manifest's
+    /// `planner` section, over the server's `[planner]`; a request's overrides still win), e.g.
+    /// `support_penalty=3 support_measure=prior`. KEY=VALUE as `lmap-server --planner`; KEY= removes
+    /// a key. Prints the section it wrote.
+    PlannerDefaults {
+        /// The checkpoint directory.
+        #[arg(long)]
+        ckpt: PathBuf,
+        /// KEY=VALUE settings (PlannerConfig names); none: print the section.
+        sets: Vec<String>,
+        /// Remove every key first.
+        #[arg(long)]
+        clear: bool,
+    },
     /// Internal: the child of [`check_dataset_in_child`]; reads a dataset file as `vqvae` or
     /// `prior` would, prints the error on stdout and exits 1 when it is refused.
     #[command(hide = true)]
@@ -538,6 +552,23 @@ fn main() -> Result<()> {
                 &a.ckpt,
             )?;
             println!("{}", serde_json::to_string_pretty(&m.prior)?);
+        }
+        Command::PlannerDefaults { ckpt, sets, clear } => {
+            let mut m = lmap_models::checkpoint::read_manifest(&ckpt)
+                .with_context(|| format!("--ckpt {}", ckpt.display()))?;
+            if clear {
+                m.planner.clear();
+            }
+            let (removed, set): (Vec<String>, Vec<String>) =
+                sets.into_iter().partition(|s| s.ends_with('='));
+            for key in &removed {
+                m.planner.remove(key.trim_end_matches('=').trim());
+            }
+            let set = lmap_planner::parse_sets(&set)?;
+            m.planner.extend(set);
+            m.validate().context("the new planner defaults")?;
+            lmap_models::checkpoint::write_manifest(&ckpt, &m)?;
+            println!("{}", serde_json::to_string_pretty(&m.planner)?);
         }
         Command::Inspect { dir } => {
             let ckpt = lmap_models::Checkpoint::load(&dir, tch::Device::Cpu)

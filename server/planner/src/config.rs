@@ -169,7 +169,63 @@ pub(crate) fn keep_count(n: u32, ratio: f32) -> u32 {
     (((n as f64) * (ratio as f64)).floor() as u32).clamp(1, n.max(1))
 }
 
+/// A planner setting that [`PlannerConfig::overlay`] could not apply.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{key}: {reason}")]
+pub struct OverlayError {
+    /// The key, as spelled in the serialized config.
+    pub key: String,
+    /// Why it was refused.
+    pub reason: String,
+}
+
+/// `KEY=VALUE` settings as a partial config for [`PlannerConfig::overlay`]: a VALUE that parses
+/// as JSON is that value (`3`, `true`), any other is a string (`prior`). A later KEY wins.
+pub fn parse_sets(
+    sets: &[String],
+) -> Result<serde_json::Map<String, serde_json::Value>, OverlayError> {
+    let mut map = serde_json::Map::new();
+    for s in sets {
+        let (k, raw) = s.split_once('=').ok_or_else(|| OverlayError {
+            key: s.clone(),
+            reason: "is not KEY=VALUE".into(),
+        })?;
+        let raw = raw.trim();
+        let val = serde_json::from_str(raw).unwrap_or(serde_json::Value::String(raw.into()));
+        map.insert(k.trim().to_string(), val);
+    }
+    Ok(map)
+}
+
 impl PlannerConfig {
+    /// This config with the values of `set` (serialized field names, their serde values) in
+    /// place of its own: the one way a partial planner config is applied (the server's
+    /// `--planner KEY=VALUE`, a model manifest's `planner` defaults). Keys are applied in order
+    /// and the error names the first one that is unknown or does not parse; ranges are
+    /// [`PlannerConfig::validate`]'s.
+    pub fn overlay(
+        &self,
+        set: &serde_json::Map<String, serde_json::Value>,
+    ) -> Result<PlannerConfig, OverlayError> {
+        let refuse = |key: &str, reason: String| OverlayError {
+            key: key.to_string(),
+            reason,
+        };
+        let mut out = self.clone();
+        for (key, value) in set {
+            let mut v = serde_json::to_value(&out).map_err(|e| refuse(key, e.to_string()))?;
+            let obj = v
+                .as_object_mut()
+                .ok_or_else(|| refuse(key, "the config is not an object".into()))?;
+            if !obj.contains_key(key) {
+                return Err(refuse(key, "unknown planner option".into()));
+            }
+            obj.insert(key.clone(), value.clone());
+            out = serde_json::from_value(v).map_err(|e| refuse(key, e.to_string()))?;
+        }
+        Ok(out)
+    }
+
     /// Checks every field's range, and the sizes against the model. The error names the field.
     pub fn validate(&self, spec: &ModelSpec) -> Result<(), PlannerError> {
         spec.validate()?;
@@ -310,5 +366,53 @@ impl PlannerConfig {
             .max(self.deep_keep())
             .max(self.online_codes())
             .max(self.codes_per_state)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sets(kv: &[&str]) -> serde_json::Map<String, serde_json::Value> {
+        parse_sets(&kv.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap()
+    }
+
+    #[test]
+    fn an_overlay_replaces_only_the_keys_it_names() {
+        let base = PlannerConfig {
+            depth: 5,
+            ..PlannerConfig::default()
+        };
+        let c = base
+            .overlay(&sets(&[
+                "support_penalty=3",
+                "support_measure=prior",
+                "widening=false",
+            ]))
+            .unwrap();
+        assert_eq!(
+            (c.support_penalty, c.support_measure, c.widening, c.depth),
+            (3.0, SupportMeasure::Prior, false, 5)
+        );
+        assert_eq!(base.overlay(&serde_json::Map::new()).unwrap(), base);
+    }
+
+    #[test]
+    fn an_overlay_error_names_the_key() {
+        let base = PlannerConfig::default();
+        let e = base.overlay(&sets(&["depth=2", "bogus=1"])).unwrap_err();
+        assert_eq!(
+            (e.key.as_str(), e.reason.as_str()),
+            ("bogus", "unknown planner option")
+        );
+        let e = base
+            .overlay(&sets(&["support_measure=nearest"]))
+            .unwrap_err();
+        assert_eq!(e.key, "support_measure");
+        assert!(e.reason.contains("nearest"), "{}", e.reason);
+        let e = base.overlay(&sets(&["depth=deep"])).unwrap_err();
+        assert_eq!(e.key, "depth");
+        let e = parse_sets(&["depth".to_string()]).unwrap_err();
+        assert_eq!(e.to_string(), "depth: is not KEY=VALUE");
     }
 }

@@ -47,8 +47,8 @@ mod tree;
 
 pub use clock::{Clock, ManualClock, SystemClock};
 pub use config::{
-    Compat, PlannerConfig, PlannerMode, Selection, SupportMeasure, OFFICIAL_EXPLORATION,
-    OFFICIAL_TREE_DISCOUNT,
+    parse_sets, Compat, OverlayError, PlannerConfig, PlannerMode, Selection, SupportMeasure,
+    OFFICIAL_EXPLORATION, OFFICIAL_TREE_DISCOUNT,
 };
 pub use error::PlannerError;
 pub use model::{

@@ -3,7 +3,7 @@
 //! is checked and applied. [`settings_of`], [`apply_overrides`] and the mapping of planner
 //! config errors to request fields ([`wire_name`]) all read this one table.
 
-use lmap_planner::{Compat, ModelSpec, PlannerConfig, PlannerMode, Selection};
+use lmap_planner::{Compat, ModelSpec, PlannerConfig, PlannerMode, Selection, SupportMeasure};
 
 use crate::config::{LimitsConfig, ServerConfig};
 use crate::error::ServeError;
@@ -119,7 +119,7 @@ macro_rules! choice {
 }
 
 /// Every `PlannerSettings` field, in proto order (overrides are checked in this order).
-pub static SETTINGS: [Setting; 18] = [
+pub static SETTINGS: [Setting; 20] = [
     count!(root_candidates => root_candidates, at most max_root_candidates),
     real!(root_keep_ratio => root_keep_ratio),
     count!(outcome_samples => outcome_samples, at most max_outcome_samples),
@@ -152,6 +152,11 @@ pub static SETTINGS: [Setting; 18] = [
     },
     real!(tree_discount => tree_discount),
     real!(reroot_tolerance => reroot_tolerance),
+    real!(support_penalty => support_penalty),
+    choice!(support_measure => support_measure: SupportMeasure {
+        Prior = "prior",
+        Reconstruction = "reconstruction",
+    }),
 ];
 
 /// The `PlannerSettings` field that carries the [`PlannerConfig`] field `config`, if any.
@@ -221,6 +226,8 @@ mod tests {
             no_search,
             tree_discount,
             reroot_tolerance,
+            support_penalty,
+            support_measure,
         } = settings_of(&PlannerConfig::default());
         let set = [
             root_candidates.is_some(),
@@ -241,6 +248,8 @@ mod tests {
             no_search.is_some(),
             tree_discount.is_some(),
             reroot_tolerance.is_some(),
+            support_penalty.is_some(),
+            support_measure.is_some(),
         ];
         assert!(set.iter().all(|&s| s), "{set:?}");
         let mut names: Vec<&str> = SETTINGS.iter().map(|s| s.wire).collect();
@@ -262,6 +271,8 @@ mod tests {
             widening: false,
             keep_ratio: 0.25,
             reroot_tolerance: 0.5,
+            support_penalty: 2.5,
+            support_measure: SupportMeasure::Prior,
             ..PlannerConfig::default()
         };
         let back = apply_overrides(&PlannerConfig::default(), &settings_of(&c), &cfg, &spec());

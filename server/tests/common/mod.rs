@@ -94,7 +94,7 @@ pub fn fake_backend(knobs: Arc<Knobs>) -> Backend {
                 thread,
             }) as Box<dyn Evaluator>)
         }),
-        default_compat: None,
+        planner_defaults: Default::default(),
     }
 }
 
