@@ -12,15 +12,52 @@ The environment is the checkpoint's (``env.env_id`` in its manifest) unless --en
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from demo import ROOT, free_port, stop, wait_ready
 
 ROWS = {"defaults": {}, "official": {"compat": "official"}, "nosearch": {"no_search": True}}
+SERVER_BIN = ROOT / "target/release/lmap-server"
+
+
+def parse_sets(sets: list[str], option: str) -> dict:
+    """KEY=VALUE settings as lmap-server reads them: a VALUE that parses as JSON is that value, else a string."""
+    out = {}
+    for kv in sets:
+        key, sep, raw = kv.partition("=")
+        if not sep:
+            raise SystemExit(f"{option}: {kv!r} is not KEY=VALUE")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
+@contextlib.contextmanager
+def serve(checkpoint: Path, log: Path, precision: str = "auto", planner: list[str] = (),
+          server_bin: Path = SERVER_BIN) -> Iterator[str]:
+    """The real server on `checkpoint` (log to `log`), ready; yields its address and stops it (SIGTERM) after."""
+    from lmap_client.client import PlannerClient
+
+    address = f"127.0.0.1:{free_port()}"
+    cmd = [str(server_bin), "--checkpoint", str(checkpoint), "--listen", address, "--no-metrics",
+           "--precision", precision, *(f"--planner={kv}" for kv in planner)]
+    with open(log, "w") as out:
+        server = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, "RUST_BACKTRACE": "0"})
+    try:
+        wait_ready(PlannerClient(address), server, log, timeout_s=120)
+        yield address
+    finally:
+        code = stop(server)
+    if code != 0:
+        sys.exit(f"the server on {checkpoint} exited with {code}; see {log}")
 
 
 def main() -> None:
@@ -35,7 +72,7 @@ def main() -> None:
     parser.add_argument("--budget-ms", type=int, default=100)
     parser.add_argument("--precision", default="auto", choices=["auto", "f32", "bf16"],
                         help="lmap-server --precision (default: the server's, auto)")
-    parser.add_argument("--server-bin", default=str(ROOT / "target/release/lmap-server"))
+    parser.add_argument("--server-bin", type=Path, default=SERVER_BIN)
     parser.add_argument("--planner", action="append", default=[], metavar="KEY=VALUE",
                         help="a server-wide planner default (lmap-server --planner); a model's manifest "
                              "defaults apply over it")
@@ -50,29 +87,13 @@ def main() -> None:
     if unknown:
         parser.error(f"--rows: unknown {unknown}, expected a subset of {list(ROWS)}")
 
-    extra = {}
-    for kv in args.set:
-        key, sep, raw = kv.partition("=")
-        if not sep:
-            parser.error(f"--set: {kv!r} is not KEY=VALUE")
-        try:
-            extra[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            extra[key] = raw
+    extra = parse_sets(args.set, "--set")
 
-    from lmap_client.client import PlannerClient
     from lmap_client.farm import FarmConfig, evaluate, format_summary, write_outputs
 
     env_id = args.env or json.loads((args.checkpoint / "manifest.json").read_text())["env"]["env_id"]
     args.out.mkdir(parents=True, exist_ok=True)
-    log = args.out / "server.log"
-    address = f"127.0.0.1:{free_port()}"
-    cmd = [args.server_bin, "--checkpoint", str(args.checkpoint), "--listen", address, "--no-metrics",
-           "--precision", args.precision, *(f"--planner={kv}" for kv in args.planner)]
-    with open(log, "w") as out:
-        server = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env={**os.environ, "RUST_BACKTRACE": "0"})
-    try:
-        wait_ready(PlannerClient(address), server, log, timeout_s=120)
+    with serve(args.checkpoint, args.out / "server.log", args.precision, args.planner, args.server_bin) as address:
         for row in rows:
             cfg = FarmConfig(env_id=env_id, policy="lmap", episodes=args.episodes, workers=args.workers,
                              seed=args.seed, servers=[address], budget_ms=args.budget_ms,
@@ -82,10 +103,6 @@ def main() -> None:
             print(f"== {args.checkpoint} {row}\n{text}", flush=True)
             (args.out / f"{row}.txt").write_text(text + "\n")
             write_outputs(result, args.out / row)
-    finally:
-        code = stop(server)
-    if code != 0:
-        sys.exit(f"eval_lmap: the server exited with {code}; see {log}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,153 @@
+"""Quality per millisecond: score and iterations per decision of lmap's defaults at each time budget, pooled over
+training seeds (one checkpoint each), with the no-search ablation and a baseline as horizontal lines. The curve
+a user reads to choose a budget.
+
+    python scripts/frontier.py --name currency-random --checkpoint models/zoo/currency-random \\
+        --checkpoint runs/lmap/currency-random-s1 --checkpoint runs/lmap/currency-random-s2 \\
+        --baseline "IQL=127.1+-5.4" --out runs/frontier/currency-random
+
+Each point: EPISODES episodes (env seeds SEED..) per checkpoint, the server's defaults (the model's manifest
+defaults included) at that budget, one env worker. Writes OUT/frontier.csv (one row per budget and per seed),
+OUT/frontier.md (the pooled table) and OUT/frontier.png. Scores are D4RL normalized where the environment has a
+reference, else raw returns. Budget-limited results depend on the CPU: the table names it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import platform
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from eval_lmap import SERVER_BIN, serve
+
+BUDGETS = (5, 10, 20, 50, 100, 200)
+
+
+def cpu_model() -> str:
+    try:
+        for line in subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.CalledProcessError):
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def score_of(row: dict) -> float:
+    n = row.get("normalized_score")
+    return float(n) if isinstance(n, float) and not np.isnan(n) else float(row["return"])
+
+
+def parse_baseline(text: str) -> tuple[str, float, float]:
+    name, _, value = text.partition("=")
+    mean, _, se = value.partition("+-")
+    if not name or not mean:
+        raise SystemExit(f"--baseline: {text!r} is not NAME=MEAN[+-SE]")
+    return name, float(mean), float(se or 0.0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--name", required=True, help="the dataset, for the table and plot titles")
+    parser.add_argument("--checkpoint", required=True, action="append", type=Path, help="one per training seed")
+    parser.add_argument("--out", required=True, type=Path)
+    parser.add_argument("--budgets", default=",".join(map(str, BUDGETS)), help="milliseconds, comma-separated")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--baseline", action="append", default=[], metavar="NAME=MEAN+-SE",
+                        help="a horizontal line (the best baseline's score on the same episodes)")
+    parser.add_argument("--precision", default="auto", choices=["auto", "f32", "bf16"])
+    parser.add_argument("--server-bin", type=Path, default=SERVER_BIN)
+    args = parser.parse_args()
+    budgets = [int(b) for b in args.budgets.split(",")]
+    baselines = [parse_baseline(b) for b in args.baseline]
+
+    from lmap_client.farm import FarmConfig, evaluate
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    scores: dict[str, list[float]] = {}  # point ("nosearch" or the budget) -> every episode's score
+    iterations: dict[str, list[float]] = {}  # point -> every decision's iterations
+    for seed_i, ck in enumerate(args.checkpoint):
+        env_id = json.loads((ck / "manifest.json").read_text())["env"]["env_id"]
+        with serve(ck, args.out / f"server-{seed_i}.log", args.precision, [], args.server_bin) as address:
+            points = [("nosearch", 100, {"no_search": True})] + [(str(b), b, {}) for b in budgets]
+            for point, budget, overrides in points:
+                cfg = FarmConfig(env_id=env_id, policy="lmap", episodes=args.episodes, workers=1, seed=args.seed,
+                                 servers=[address], budget_ms=budget, overrides=overrides)
+                result = evaluate(cfg)
+                ok = [r for r in result.rows if not r.get("error")]
+                ep_scores = [score_of(r) for r in ok]
+                its = [float(i) for r in ok for i in r.get("_iterations", [])]
+                scores.setdefault(point, []).extend(ep_scores)
+                iterations.setdefault(point, []).extend(its)
+                lat = result.summary.get("latency_ms") or {}
+                rows.append({"checkpoint": str(ck), "point": point, "budget_ms": budget, "episodes": len(ok),
+                             "failed": len(result.rows) - len(ok), "score_mean": float(np.mean(ep_scores)),
+                             "iterations_mean": float(np.mean(its)) if its else 0.0,
+                             "latency_p50_ms": lat.get("p50", ""), "latency_p99_ms": lat.get("p99", "")})
+                print(f"{ck} {point:>8}: score {np.mean(ep_scores):8.2f}  iterations {rows[-1]['iterations_mean']:6.1f}"
+                      f"  failed {rows[-1]['failed']}", flush=True)
+
+    with open(args.out / "frontier.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+    def pooled(point: str) -> tuple[float, float]:
+        v = np.asarray(scores[point])
+        return float(v.mean()), float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
+
+    cpu = cpu_model()
+    lines = [f"### {args.name}: quality per millisecond", "",
+             f"lmap defaults, {len(args.checkpoint)} training seed(s) x {args.episodes} episodes (env seeds "
+             f"{args.seed}-{args.seed + args.episodes - 1}), one env worker, CPU: {cpu}.", "",
+             "| budget (ms) | score (mean ± s.e.) | iterations / decision (mean) | p50 iterations |",
+             "|---:|---:|---:|---:|"]
+    for b in budgets:
+        m, se = pooled(str(b))
+        its = np.asarray(iterations[str(b)])
+        lines.append(f"| {b} | {m:.2f} ± {se:.2f} | {its.mean():.1f} | {np.percentile(its, 50):.0f} |")
+    m, se = pooled("nosearch")
+    lines.append(f"| no search | {m:.2f} ± {se:.2f} | - | - |")
+    for name, bm, bse in baselines:
+        lines.append(f"| {name} | {bm:.2f} ± {bse:.2f} | - | - |")
+    (args.out / "frontier.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, ax_it) = plt.subplots(1, 2, figsize=(11, 4.2))
+    ms = [pooled(str(b)) for b in budgets]
+    ax.errorbar(budgets, [m for m, _ in ms], yerr=[se for _, se in ms], marker="o", capsize=3, label="lmap defaults")
+    m, se = pooled("nosearch")
+    ax.axhline(m, color="gray", linestyle="--", label=f"no search ({m:.1f})")
+    ax.axhspan(m - se, m + se, color="gray", alpha=0.15)
+    for (name, bm, bse), color in zip(baselines, ("tab:red", "tab:green", "tab:purple"), strict=False):
+        ax.axhline(bm, color=color, linestyle=":", label=f"{name} ({bm:.1f})")
+        ax.axhspan(bm - bse, bm + bse, color=color, alpha=0.1)
+    for a in (ax, ax_it):
+        a.set_xscale("log")
+        a.set_xticks(budgets, [str(b) for b in budgets])
+        a.set_xlabel("budget per decision (ms)")
+    ax.set_ylabel("score")
+    ax.set_title(f"{args.name}: score vs budget")
+    ax.legend(fontsize=8)
+    ax_it.plot(budgets, [np.mean(iterations[str(b)]) for b in budgets], marker="o")
+    ax_it.set_ylabel("iterations per decision (mean)")
+    ax_it.set_title(cpu, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(args.out / "frontier.png", dpi=110)
+    print(f"wrote {args.out / 'frontier.md'}, {args.out / 'frontier.csv'}, {args.out / 'frontier.png'}")
+
+
+if __name__ == "__main__":
+    main()
