@@ -27,6 +27,8 @@
 //! | `lmap_model_batch_requests` | histogram | `model`, `network`, `kind` | searches merged into one forward pass |
 //! | `lmap_model_errors_total` | counter | `model`, `network`, `kind` | failed forward passes |
 //! | `lmap_active_searches` | gauge | `model`, `thread` | decisions in progress on a planner thread |
+//! | `lmap_planner_queue_depth` | gauge | `model`, `thread` | Acts queued for a planner thread that it has not taken yet |
+//! | `lmap_planner_loop_seconds` | histogram | `model`, `thread` | one pass of a planner thread's loop over its decisions (search and forward passes; its waits for requests are not in it): `rate(…_sum)` is the thread's busy fraction |
 //! | `lmap_cancelled_total` | counter | `stage` (`queued`, `search`) | Acts whose caller went away |
 //! | `lmap_panics_total` | counter | `where` (`search`, `model`) | caught panics |
 //! | `lmap_executor_restarts_total` | counter | | planner-loop restarts (of any thread) |
@@ -79,6 +81,8 @@ pub const BATCH_ROWS: &str = "lmap_model_batch_rows";
 pub const BATCH_REQUESTS: &str = "lmap_model_batch_requests";
 pub const MODEL_ERRORS: &str = "lmap_model_errors_total";
 pub const ACTIVE_SEARCHES: &str = "lmap_active_searches";
+pub const QUEUE_DEPTH: &str = "lmap_planner_queue_depth";
+pub const LOOP_SECONDS: &str = "lmap_planner_loop_seconds";
 pub const CANCELLED: &str = "lmap_cancelled_total";
 pub const PANICS: &str = "lmap_panics_total";
 pub const EXECUTOR_RESTARTS: &str = "lmap_executor_restarts_total";
@@ -172,6 +176,15 @@ fn describe() {
     describe_histogram!(ITERATIONS, "MCTS iterations per decision");
     describe_histogram!(FORWARD_SECONDS, Unit::Seconds, "Merged forward pass time");
     describe_histogram!(BATCH_ROWS, "Rows per merged forward pass");
+    describe_gauge!(
+        QUEUE_DEPTH,
+        "Acts queued for a planner thread, not yet taken"
+    );
+    describe_histogram!(
+        LOOP_SECONDS,
+        Unit::Seconds,
+        "One planner-loop pass over its decisions; rate of the sum is the busy fraction"
+    );
     describe_histogram!(
         BUDGET_SLACK,
         Unit::Seconds,

@@ -75,17 +75,25 @@ async fn episodes_are_spread_over_the_threads_and_each_keeps_its_own() {
             .unwrap();
         assert_eq!(act_on(&mut t, id, 0.0).await, emptied, "{id}");
     }
-    // Rows per pass and the searches in progress are reported per thread.
+    // Rows per pass, busy time, queue depth and the searches in progress are reported per thread.
     let text = render();
     for thread in ["0", "1"] {
         let passes = metric_sum(&text, "lmap_model_batch_rows_count", &[("thread", thread)]);
         assert!(passes > 0.0, "no passes of thread {thread} in\n{text}");
-        let label = format!("thread=\"{thread}\"");
-        assert!(
-            text.lines()
-                .any(|l| l.starts_with("lmap_active_searches{") && l.contains(&label)),
-            "{text}"
+        let loops = metric_sum(
+            &text,
+            "lmap_planner_loop_seconds_count",
+            &[("thread", thread)],
         );
+        assert!(loops > 0.0, "no busy loops of thread {thread} in\n{text}");
+        let label = format!("thread=\"{thread}\"");
+        for series in ["lmap_active_searches{", "lmap_planner_queue_depth{"] {
+            assert!(
+                text.lines()
+                    .any(|l| l.starts_with(series) && l.contains(&label)),
+                "no {series} of thread {thread} in\n{text}"
+            );
+        }
     }
     t.running.stop().await.unwrap();
 }

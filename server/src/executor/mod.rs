@@ -193,6 +193,11 @@ impl Drop for Placement {
     }
 }
 
+/// The `lmap_planner_queue_depth` series of thread `thread` of `model`.
+pub(crate) fn queue_depth_gauge(model: &str, thread: &str) -> metrics::Gauge {
+    metrics::gauge!(crate::metrics::QUEUE_DEPTH, "model" => model.to_string(), "thread" => thread.to_string())
+}
+
 /// Handle to the planner threads. Dropping it stops them after their queued jobs.
 pub struct Executor {
     /// Each thread's queue.
@@ -201,6 +206,9 @@ pub struct Executor {
     state: watch::Receiver<ExecState>,
     /// Open episodes placed on each thread.
     placed: Arc<Mutex<Vec<usize>>>,
+    /// Each thread's `lmap_planner_queue_depth`: raised here before a job is queued, lowered by
+    /// the thread when it takes the job.
+    queue_depth: Vec<metrics::Gauge>,
     threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
 }
 
@@ -234,6 +242,9 @@ impl Executor {
         let (states, state) = States::new(n);
         let mut queues = Vec::with_capacity(n);
         let mut threads = Vec::with_capacity(n);
+        let queue_depth = (0..n)
+            .map(|i| queue_depth_gauge(model, &i.to_string()))
+            .collect();
         for i in 0..n {
             let (tx, rx) = mpsc::sync_channel(cfg.queue_capacity.max(1) as usize);
             queues.push(tx);
@@ -259,6 +270,7 @@ impl Executor {
             states,
             state,
             placed: Arc::new(Mutex::new(vec![0; n])),
+            queue_depth,
             threads: Mutex::new(threads),
         }
     }
@@ -274,6 +286,7 @@ impl Executor {
             states,
             state,
             placed: Arc::new(Mutex::new(vec![0])),
+            queue_depth: vec![metrics::Gauge::noop()],
             threads: Mutex::new(Vec::new()),
         }
     }
@@ -298,7 +311,14 @@ impl Executor {
     /// Queues an Act on the episode's thread. On a full queue the job is handed back with
     /// RESOURCE_EXHAUSTED.
     pub fn submit(&self, on: &Placement, job: ActJob) -> Result<(), (Box<ActJob>, ServeError)> {
-        match self.queues[on.thread].try_send(Msg::Act(Box::new(job))) {
+        // Raised first: the thread may take the job (and lower it) before try_send returns.
+        let depth = &self.queue_depth[on.thread];
+        depth.increment(1.0);
+        let sent = self.queues[on.thread].try_send(Msg::Act(Box::new(job)));
+        if sent.is_err() {
+            depth.decrement(1.0);
+        }
+        match sent {
             Ok(()) => Ok(()),
             Err(TrySendError::Full(Msg::Act(j))) => Err((
                 j,

@@ -54,21 +54,22 @@ pub(super) fn thread_main(
     let mut first = true;
     let label = thread.to_string();
     let mut margins = MarginLearner::new(cfg.min_margin_ms, model.clone(), label.clone());
+    let depth = super::queue_depth_gauge(&model, &label);
     loop {
         let built = catch_unwind(AssertUnwindSafe(|| factory(thread)));
         let mut evaluator = match built {
             Ok(Ok(e)) => e,
-            Ok(Err(e)) => return fail_all(&rx, &state, e),
+            Ok(Err(e)) => return fail_all(&rx, &state, &depth, e),
             Err(p) => {
                 let why = format!("evaluator panicked: {}", panic_message(&*p));
-                return fail_all(&rx, &state, why);
+                return fail_all(&rx, &state, &depth, why);
             }
         };
         if first {
             if cfg.warmup {
                 match warmup(evaluator.as_mut(), &spec, &cfg) {
                     Ok(t) => margins.seed(t),
-                    Err(e) => return fail_all(&rx, &state, format!("warm-up failed: {e}")),
+                    Err(e) => return fail_all(&rx, &state, &depth, format!("warm-up failed: {e}")),
                 }
             }
             state.send(ExecState::Ready);
@@ -87,6 +88,8 @@ pub(super) fn thread_main(
             thread: label.clone(),
             model: model.clone(),
             recent_loops: Default::default(),
+            queue_depth: depth.clone(),
+            loop_seconds: metrics::histogram!(m::LOOP_SECONDS, "model" => model.clone(), "thread" => label.clone()),
         };
         match catch_unwind(AssertUnwindSafe(|| lp.run(&rx, evaluator.as_mut()))) {
             Ok(true) => return,
@@ -103,12 +106,13 @@ pub(super) fn thread_main(
 }
 
 /// Answers every queued and future job UNAVAILABLE (the evaluator could not be built).
-fn fail_all(rx: &mpsc::Receiver<Msg>, state: &Reporter, why: String) {
+fn fail_all(rx: &mpsc::Receiver<Msg>, state: &Reporter, depth: &metrics::Gauge, why: String) {
     tracing::error!(error = %why, "planner thread failed");
     state.send(ExecState::Failed(why.clone()));
     while let Ok(msg) = rx.recv() {
         match msg {
             Msg::Act(job) => {
+                depth.decrement(1.0);
                 let mut h = Held::new(*job);
                 h.fail(ServeError::Unavailable(format!("model unavailable: {why}")));
             }
@@ -216,6 +220,10 @@ struct Loop<'a> {
     /// The last [`LOOP_WINDOW`] loops' times, seconds: a fallback must come before the slow
     /// loops too, so it is judged at their 90th percentile.
     recent_loops: std::collections::VecDeque<f64>,
+    /// This thread's `lmap_planner_queue_depth`, lowered as each job is taken.
+    queue_depth: metrics::Gauge,
+    /// This thread's `lmap_planner_loop_seconds`.
+    loop_seconds: metrics::Histogram,
 }
 
 /// Loops in [`Loop::recent_loops`].
@@ -296,6 +304,7 @@ impl Loop<'_> {
                 let t = self.clock.now();
                 self.run_batches(ev);
                 let secs = self.clock.now().saturating_duration_since(t).as_secs_f64();
+                self.loop_seconds.record(secs);
                 self.loop_secs = Some(match self.loop_secs {
                     None => secs,
                     Some(m) => m + LOOP_ALPHA * (secs - m),
@@ -339,6 +348,7 @@ impl Loop<'_> {
     }
 
     fn start(&mut self, job: ActJob) {
+        self.queue_depth.decrement(1.0);
         // The session's address identifies the episode while it lives.
         let episode = Arc::as_ptr(&job.slot) as *const () as usize;
         self.recent.insert(episode, self.clock.now());
