@@ -22,7 +22,9 @@ from pathlib import Path
 
 from demo import ROOT, free_port, stop, wait_ready
 
-ROWS = {"defaults": {}, "official": {"compat": "official"}, "nosearch": {"no_search": True}}
+# The official planner multiplies its out-of-distribution term by zero: its row has no support penalty even
+# where the model's manifest sets one.
+ROWS = {"defaults": {}, "official": {"compat": "official", "support_penalty": 0.0}, "nosearch": {"no_search": True}}
 SERVER_BIN = ROOT / "target/release/lmap-server"
 
 

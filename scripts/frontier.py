@@ -80,7 +80,7 @@ def main() -> None:
             for point, budget, overrides in points:
                 cfg = FarmConfig(env_id=env_id, policy="lmap", episodes=args.episodes, workers=1, seed=args.seed,
                                  servers=[address], budget_ms=budget, overrides=overrides)
-                result = evaluate(cfg)
+                result = evaluate(cfg, progress=False)
                 ok = [r for r in result.rows if not r.get("error")]
                 ep_scores = [score_of(r) for r in ok]
                 its = [float(i) for r in ok for i in r.get("_iterations", [])]

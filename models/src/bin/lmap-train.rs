@@ -582,6 +582,12 @@ fn main() -> Result<()> {
             };
             println!("checkpoint {}", dir.display());
             println!("  digest      {}", ckpt.digest()?);
+            if !m.planner.is_empty() {
+                println!(
+                    "  planner     {}",
+                    serde_json::Value::Object(m.planner.clone())
+                );
+            }
             println!(
                 "  env         {} (L = {}, T = {}, γ = {})",
                 m.env.env_id, m.env.macro_len, m.env.tokens_per_window, m.env.discount
