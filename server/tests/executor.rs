@@ -93,7 +93,11 @@ struct Seen {
 }
 
 /// The reference loop over `plan_batches`.
-fn reference(max_rows: usize, base: Instant) -> (Vec<(RequestKind, usize)>, Vec<Seen>) {
+fn reference(
+    jobs: Vec<Job>,
+    max_rows: usize,
+    base: Instant,
+) -> (Vec<(RequestKind, usize)>, Vec<Seen>) {
     struct Sim {
         search: EpisodeSearch,
         pending: Option<ModelRequest>,
@@ -105,7 +109,7 @@ fn reference(max_rows: usize, base: Instant) -> (Vec<(RequestKind, usize)>, Vec<
     let o = SPEC.obs_dim;
     let log: Log = Arc::default();
     let mut ev = Logged::new(log.clone());
-    let mut sims: Vec<Sim> = jobs()
+    let mut sims: Vec<Sim> = jobs
         .into_iter()
         .map(|j| {
             let deadline = base + Duration::from_secs(j.deadline_s);
@@ -210,7 +214,11 @@ impl SearchSlot for Slot {
 }
 
 /// The real executor, every job queued before its thread builds the evaluator.
-fn executor(max_rows: usize, base: Instant) -> (Vec<(RequestKind, usize)>, Vec<Seen>) {
+fn executor(
+    jobs: Vec<Job>,
+    max_rows: usize,
+    base: Instant,
+) -> (Vec<(RequestKind, usize)>, Vec<Seen>) {
     let log: Log = Arc::default();
     let (open, gate) = mpsc::channel::<()>();
     let factory_log = log.clone();
@@ -232,7 +240,7 @@ fn executor(max_rows: usize, base: Instant) -> (Vec<(RequestKind, usize)>, Vec<S
     );
     let on = ex.place();
     let mut replies = Vec::new();
-    for j in jobs() {
+    for j in jobs {
         let (tx, rx) = tokio::sync::oneshot::channel();
         let job = ActJob {
             slot: Arc::new(Slot),
@@ -275,8 +283,8 @@ fn the_planner_threads_passes_are_the_planned_ones() {
     let base = Instant::now() + Duration::from_secs(3600);
     // No merging; slices (a pre-construction level is 64 decode rows); everything fits.
     for max_rows in [0, 24, 4096] {
-        let (want_passes, want_seen) = reference(max_rows, base);
-        let (passes, seen) = executor(max_rows, base);
+        let (want_passes, want_seen) = reference(jobs(), max_rows, base);
+        let (passes, seen) = executor(jobs(), max_rows, base);
         assert_eq!(passes, want_passes, "max_batch_rows {max_rows}");
         assert_eq!(seen, want_seen, "max_batch_rows {max_rows}");
         // The cases differ: one search per pass, or merging (and slicing at 24 rows).
@@ -292,4 +300,16 @@ fn the_planner_threads_passes_are_the_planned_ones() {
             assert_eq!(passes.iter().map(|p| p.1).max(), Some(24));
         }
     }
+}
+
+#[test]
+fn a_lone_searchs_requests_go_whole_as_without_batching() {
+    let base = Instant::now() + Duration::from_secs(3600);
+    let lone = || jobs().into_iter().take(1).collect::<Vec<_>>();
+    // Nobody can join it: cutting its 64-row levels at 24 rows would only add passes.
+    let (want_passes, want_seen) = reference(lone(), 0, base);
+    let (passes, seen) = executor(lone(), 24, base);
+    assert_eq!(passes, want_passes);
+    assert_eq!(seen, want_seen);
+    assert!(passes.iter().any(|p| p.1 > 24), "{passes:?}");
 }

@@ -6,6 +6,10 @@
 //! searches), the budget-cut rate and the deadline-overrun rate (latency > budget), and the
 //! batching/no-batching throughput ratio per concurrency.
 //!
+//! Each thread count of `--planner-threads` (default: 1, the old single-thread path, and the
+//! server's default, one per CPU) is a server of its own, run with and without batching in the
+//! same process; the ratios of each pool to one thread are printed beside the table.
+//!
 //! `--heavy N` adds N heavy episodes to every cell (`codes_per_state` 128, `outcome_samples` 64,
 //! a 10 s budget: legal requests that want far more work than the others); the table's rows are
 //! then the normal episodes', and a second table gives the heavy ones', so that one can see
@@ -58,9 +62,10 @@ struct Args {
     /// The heavy episodes' budget, milliseconds.
     #[arg(long, default_value_t = 10_000)]
     heavy_budget_ms: u32,
-    /// Planner threads of the server [default: the server's, one per CPU].
-    #[arg(long)]
-    planner_threads: Option<u32>,
+    /// Planner thread counts to compare, each a server of its own (comma-separated) [default:
+    /// 1 and the server's default, one per CPU].
+    #[arg(long, value_delimiter = ',')]
+    planner_threads: Vec<u32>,
 }
 
 /// What one episode's task asks for.
@@ -254,51 +259,21 @@ async fn main() -> anyhow::Result<()> {
     let handle = m::install().context("metrics recorder")?;
     let mut results = Vec::new();
     let mut heavy = Vec::new();
-    for batching in [true, false] {
-        let backend = Backend::from_checkpoint(&args.checkpoint)?;
-        let norm = backend
-            .normalizer
-            .clone()
-            .context("checkpoint normalizer")?;
-        let mut cfg = ServerConfig {
-            checkpoint: Some(args.checkpoint.clone()),
-            listen: "127.0.0.1:0".parse()?,
-            ..ServerConfig::default()
-        };
-        if let Some(n) = args.planner_threads {
-            cfg.executor.planner_threads = n;
-        }
-        cfg.executor.max_batch_rows = if batching { args.max_batch_rows } else { 0 };
-        cfg.executor.max_wait_us = if batching { args.max_wait_us } else { 0 };
-        cfg.limits.max_budget_ms = cfg
-            .limits
-            .max_budget_ms
-            .max(args.budget_ms)
-            .max(args.heavy_budget_ms);
-        let running = server::spawn(cfg, backend).await?;
-        running.ready().await;
-        let ch = tonic::transport::Channel::from_shared(format!("http://{}", running.addr))?
-            .connect()
-            .await?;
-        let client = PlannerClient::new(ch);
-        let tag = if batching { "on" } else { "off" };
-        for &n in &args.episodes {
-            let (c, h) = cell(&client, n, &args, &norm.mean, &norm.std, &handle, tag).await?;
-            eprintln!(
-                "batching {tag:>3} episodes {n:>3}: {:.1} decisions/s",
-                c.decisions as f64 / c.secs
-            );
-            results.push((batching, n, c));
-            heavy.push((batching, n, h));
-        }
-        running.stop().await?;
+    let mut thread_counts = args.planner_threads.clone();
+    if thread_counts.is_empty() {
+        thread_counts = vec![1, lmap_server::config::default_planner_threads()];
     }
-    let threads = args
-        .planner_threads
-        .unwrap_or_else(lmap_server::config::default_planner_threads);
+    thread_counts.dedup();
+    for &threads in &thread_counts {
+        for batching in [true, false] {
+            let (r, h) = run_server(&args, threads, batching, &handle).await?;
+            results.extend(r);
+            heavy.extend(h);
+        }
+    }
     println!(
-        "budget {} ms, iteration cap {}, {} s per cell, max_batch_rows {} (on) / 0 (off), max_wait {} us, {threads} planner threads",
-        args.budget_ms, args.iterations, args.seconds, args.max_batch_rows, args.max_wait_us
+        "budget {} ms, iteration cap {}, {} s per cell, max_batch_rows {} (on) / 0 (off), max_wait {} us, planner threads {:?}",
+        args.budget_ms, args.iterations, args.seconds, args.max_batch_rows, args.max_wait_us, thread_counts
     );
     if args.heavy > 0 {
         println!(
@@ -306,12 +281,13 @@ async fn main() -> anyhow::Result<()> {
             args.heavy, args.heavy_budget_ms
         );
     }
-    println!("| batching | episodes | decisions/s | iterations/s | p50 ms | p99 ms | rows/pass | searches/pass | budget-cut | prior fallback | overrun | server overrun | errors |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
-    for (b, n, c) in &results {
+    println!("| threads | batching | episodes | decisions/s | iterations/s | p50 ms | p99 ms | rows/pass | searches/pass | budget-cut | prior fallback | overrun | server overrun | errors |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for (t, b, n, c) in &results {
         let dn = c.decisions.max(1) as f64;
         println!(
-            "| {} | {} | {:.1} | {:.0} | {:.2} | {:.2} | {:.1} | {:.2} | {:.1}% | {:.1}% | {:.2}% | {:.2}% | {}{} |",
+            "| {} | {} | {} | {:.1} | {:.0} | {:.2} | {:.2} | {:.1} | {:.2} | {:.1}% | {:.1}% | {:.2}% | {:.2}% | {}{} |",
+            t,
             if *b { "on" } else { "off" },
             n,
             c.decisions as f64 / c.secs,
@@ -334,11 +310,12 @@ async fn main() -> anyhow::Result<()> {
     }
     if args.heavy > 0 {
         println!("heavy episodes:");
-        println!("| batching | beside normal episodes | decisions | mean iterations | p50 s | max s | overrun | errors |");
-        println!("|---|---|---|---|---|---|---|---|");
-        for (b, n, h) in &heavy {
+        println!("| threads | batching | beside normal episodes | decisions | mean iterations | p50 s | max s | overrun | errors |");
+        println!("|---|---|---|---|---|---|---|---|---|");
+        for (t, b, n, h) in &heavy {
             println!(
-                "| {} | {} | {} | {:.0} | {:.2} | {:.2} | {} | {} |",
+                "| {} | {} | {} | {} | {:.0} | {:.2} | {:.2} | {} | {} |",
+                t,
                 if *b { "on" } else { "off" },
                 n,
                 h.decisions,
@@ -350,20 +327,80 @@ async fn main() -> anyhow::Result<()> {
             );
         }
     }
+    let get = |t: u32, b: bool, n: usize| {
+        results
+            .iter()
+            .find(|(tt, bb, nn, _)| *tt == t && *bb == b && *nn == n)
+            .map(|(_, _, _, c)| (c.decisions as f64 / c.secs, c.iterations as f64 / c.secs))
+    };
     for &n in &args.episodes {
-        let get = |b: bool| {
-            results
-                .iter()
-                .find(|(bb, nn, _)| *bb == b && *nn == n)
-                .map(|(_, _, c)| (c.decisions as f64 / c.secs, c.iterations as f64 / c.secs))
-        };
-        if let (Some(on), Some(off)) = (get(true), get(false)) {
-            println!(
-                "episodes {n}: throughput ratio batching/no-batching = {:.2} (decisions), {:.2} (iterations)",
-                on.0 / off.0.max(1e-9),
-                on.1 / off.1.max(1e-9)
-            );
+        for &t in &thread_counts {
+            if let (Some(on), Some(off)) = (get(t, true, n), get(t, false, n)) {
+                println!(
+                    "episodes {n}, {t} threads: batching/no-batching = {:.2} (decisions), {:.2} (iterations)",
+                    on.0 / off.0.max(1e-9),
+                    on.1 / off.1.max(1e-9)
+                );
+            }
+            if t != 1 {
+                if let (Some(pool), Some(one)) = (get(t, true, n), get(1, true, n)) {
+                    println!(
+                        "episodes {n}, batching on: {t} threads / 1 thread = {:.2} (decisions), {:.2} (iterations)",
+                        pool.0 / one.0.max(1e-9),
+                        pool.1 / one.1.max(1e-9)
+                    );
+                }
+            }
         }
     }
     Ok(())
+}
+
+/// Cells by planner threads, batching and episodes.
+type Cells = Vec<(u32, bool, usize, Cell)>;
+
+/// One server (`threads` planner threads, batching on or off) driven at every concurrency.
+async fn run_server(
+    args: &Args,
+    threads: u32,
+    batching: bool,
+    handle: &metrics_exporter_prometheus::PrometheusHandle,
+) -> anyhow::Result<(Cells, Cells)> {
+    let backend = Backend::from_checkpoint(&args.checkpoint)?;
+    let norm = backend
+        .normalizer
+        .clone()
+        .context("checkpoint normalizer")?;
+    let mut cfg = ServerConfig {
+        checkpoint: Some(args.checkpoint.clone()),
+        listen: "127.0.0.1:0".parse()?,
+        ..ServerConfig::default()
+    };
+    cfg.executor.planner_threads = threads;
+    cfg.executor.max_batch_rows = if batching { args.max_batch_rows } else { 0 };
+    cfg.executor.max_wait_us = if batching { args.max_wait_us } else { 0 };
+    cfg.limits.max_budget_ms = cfg
+        .limits
+        .max_budget_ms
+        .max(args.budget_ms)
+        .max(args.heavy_budget_ms);
+    let running = server::spawn(cfg, backend).await?;
+    running.ready().await;
+    let ch = tonic::transport::Channel::from_shared(format!("http://{}", running.addr))?
+        .connect()
+        .await?;
+    let client = PlannerClient::new(ch);
+    let tag = if batching { "on" } else { "off" };
+    let (mut results, mut heavy) = (Vec::new(), Vec::new());
+    for &n in &args.episodes {
+        let (c, h) = cell(&client, n, args, &norm.mean, &norm.std, handle, tag).await?;
+        eprintln!(
+            "{threads} threads, batching {tag:>3}, episodes {n:>3}: {:.1} decisions/s",
+            c.decisions as f64 / c.secs
+        );
+        results.push((threads, batching, n, c));
+        heavy.push((threads, batching, n, h));
+    }
+    running.stop().await?;
+    Ok((results, heavy))
 }

@@ -275,7 +275,7 @@ impl Loop<'_> {
             self.forget_quiet_episodes();
             // Waiting pays only when another episode may ask soon: one seen lately that has no
             // decision in flight. A lone episode's next request comes after this decision.
-            let others_expected = self.recent.len() > self.active.len();
+            let others_expected = self.others_expected();
             if batching && !max_wait.is_zero() && !shutdown && others_expected {
                 let until = Instant::now() + max_wait;
                 while fullest_kind_rows(&self.pending().1) < self.cfg.max_batch_rows as usize {
@@ -325,6 +325,24 @@ impl Loop<'_> {
                 }
                 return true;
             }
+        }
+    }
+
+    /// Another episode may ask soon: one seen within [`RECENT`] has no decision in flight.
+    fn others_expected(&self) -> bool {
+        self.recent.len() > self.active.len()
+    }
+
+    /// The row limit of a pass: the configured one, except for a lone search that nobody else
+    /// may join (one decision in flight, no other episode seen lately), whose requests go whole
+    /// as without batching: cutting them at the limit only adds passes (a single episode with
+    /// batching on ran at 0.82x its throughput with batching off; lmap-load, hopper-mod, AMD
+    /// EPYC). 0: no limit, one request per kind per pass.
+    fn pass_rows(&self) -> usize {
+        if self.active.len() == 1 && !self.others_expected() {
+            0
+        } else {
+            self.cfg.max_batch_rows as usize
         }
     }
 
@@ -459,7 +477,7 @@ impl Loop<'_> {
         let loops = |n: usize| Duration::from_secs_f64((n as f64 * loop_secs).min(1e6));
         let slow_loops = |n: usize| Duration::from_secs_f64((n as f64 * slow_secs).min(1e6));
         let (ids, wants) = self.pending();
-        let max_rows = self.cfg.max_batch_rows as usize;
+        let max_rows = self.pass_rows();
         let mut order: Vec<usize> = (0..wants.len()).collect();
         order.sort_by_key(|&k| (wants[k].kind, wants[k].priority, wants[k].deadline));
         let (mut early, mut fall_back) = (Vec::new(), Vec::new());
@@ -581,7 +599,7 @@ impl Loop<'_> {
     fn run_batches(&mut self, ev: &mut dyn Evaluator) {
         let o = self.spec.obs_dim;
         let (ids, wants) = self.pending();
-        let passes = plan_batches(&wants, self.cfg.max_batch_rows as usize);
+        let passes = plan_batches(&wants, self.pass_rows());
         // (active index, response) pairs to deliver.
         let mut deliveries: Vec<(usize, Result<ModelResponse, ServeError>)> = Vec::new();
         for pass in passes {
