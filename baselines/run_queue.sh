@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Train, export and evaluate the baseline runs one at a time (one core), skipping finished ones.
-# Usage: bash baselines/run_queue.sh DATASET_NAME "algo:seed:steps ..."   (from the repository root)
+# Usage: bash baselines/run_queue.sh DATASET_NAME "algo:seed:budget ..."   (from the repository root)
+#   budget: gradient steps, or a wall-clock "NNNs" (equal compute: train_d3rlpy.py --wall-seconds)
 #   e.g. bash baselines/run_queue.sh hopper-mod-medium "bc:0:20000 iql:0:30000 cql:0:10000"
+#        bash baselines/run_queue.sh currency-random "iql:0:1350s cql:0:1350s"   (runs go to .../iql-s0-1350s)
 set -euo pipefail
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 ds=$1; shift
@@ -10,13 +12,18 @@ env=$(.venv/bin/python -m lmap_client.collect summary "data/$ds.hdf5" | .venv/bi
 for item in $1; do
   IFS=: read -r algo seed steps <<<"$item"
   name=$algo-s$seed
+  budget=(--steps "$steps")
+  if [[ $steps == *s ]]; then
+    name=$name-$steps
+    budget=(--wall-seconds "${steps%s}")
+  fi
   run=runs/baselines/$ds/$name
   pol=baselines/policies/$ds
   mkdir -p "$run" "$pol"
   if [ ! -f "$run/train.json" ]; then
     echo "$(date -u +%T) train $ds $name steps=$steps"
     .venv-baselines/bin/python baselines/train_d3rlpy.py --algo "$algo" --data "data/$ds.hdf5" --seed "$seed" \
-      --steps "$steps" --save-interval 5 --out "$run" > "$run/train.log" 2>&1
+      "${budget[@]}" --save-interval 5 --out "$run" > "$run/train.log" 2>&1
   fi
   cp "$run/policy.npz" "$pol/$name.npz"
   cp "$run/train.json" "$pol/$name.train.json"

@@ -5,6 +5,11 @@ Run with the separate baselines venv (d3rlpy 2.8.1 pins gymnasium==1.0.0; see ba
     OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 .venv-baselines/bin/python baselines/train_d3rlpy.py \
         --algo iql --data data/hopper-mod-medium.hdf5 --seed 0 --steps 50000 --out runs/baselines/medium/iql-s0
 
+Equal compute: ``--wall-seconds S`` instead of ``--steps`` trains for about S seconds (the wall-clock one lmap
+training seed took on the same data). A calibration run of one epoch on the same data and config measures the
+throughput, and the run's steps are that rate times S, rounded down to whole epochs (so IQL's cosine schedule
+still ends at the last step); train.json records the budget, the calibration and the steps this gave.
+
 Writes into --out:
   model.d3        the full d3rlpy model (config + parameters + optimizer state), d3rlpy's ``load_learnable``
   policy.npz      the actor exported to ``lmap_client.policy.ActorPolicy`` layout (verified, see export.py)
@@ -87,25 +92,52 @@ def make_algo(name: str, steps: int, device: str):
     return cfg.create(device=device)
 
 
+def steps_for_wall(args: argparse.Namespace, dataset: d3rlpy.dataset.MDPDataset, out: Path) -> tuple[int, dict]:
+    """Whole epochs that fit in ``args.wall_seconds`` at the throughput of one calibration epoch (same data,
+    config and seed; its own log directory)."""
+    d3rlpy.seed(args.seed)
+    probe = make_algo(args.algo, args.steps_per_epoch, args.device)
+    fitter = probe.fitter(dataset, n_steps=args.steps_per_epoch, n_steps_per_epoch=args.steps_per_epoch,
+                          experiment_name="calibration", with_timestamp=False,
+                          logger_adapter=d3rlpy.logging.FileAdapterFactory(root_dir=str(out)),
+                          show_progress=False, save_interval=10**9)
+    t = time.time()
+    for _ in fitter:
+        pass
+    rate = args.steps_per_epoch / (time.time() - t)
+    epochs = max(1, int(args.wall_seconds * rate // args.steps_per_epoch))
+    return epochs * args.steps_per_epoch, {"steps": args.steps_per_epoch, "steps_per_s": round(rate, 2)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algo", required=True, choices=["bc", "iql", "cql"])
     ap.add_argument("--data", required=True)
     ap.add_argument("--seed", type=int, required=True)
-    ap.add_argument("--steps", type=int, required=True, help="gradient steps (multiple of --steps-per-epoch)")
+    budget = ap.add_mutually_exclusive_group(required=True)
+    budget.add_argument("--steps", type=int, help="gradient steps (multiple of --steps-per-epoch)")
+    budget.add_argument("--wall-seconds", type=float,
+                        help="train for about this wall-clock instead (steps set by a one-epoch calibration)")
     ap.add_argument("--steps-per-epoch", type=int, default=1000)
     ap.add_argument("--save-interval", type=int, default=10, help="checkpoint every this many epochs")
     ap.add_argument("--out", required=True)
     ap.add_argument("--device", default="cpu:0")
     args = ap.parse_args()
-    if args.steps % args.steps_per_epoch:
-        ap.error("--steps must be a multiple of --steps-per-epoch")
+    if args.steps is not None and (args.steps <= 0 or args.steps % args.steps_per_epoch):
+        ap.error("--steps must be a positive multiple of --steps-per-epoch")
+    if args.wall_seconds is not None and not args.wall_seconds > 0:
+        ap.error("--wall-seconds must be > 0")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
-    d3rlpy.seed(args.seed)
     dataset, obs = load_dataset(args.data)
+    calibration = None
+    if args.wall_seconds is not None:
+        args.steps, calibration = steps_for_wall(args, dataset, out)
+        print(f"[{args.algo} s{args.seed}] {args.wall_seconds:.0f} s at {calibration['steps_per_s']:.1f} steps/s: "
+              f"{args.steps} steps", flush=True)
+    d3rlpy.seed(args.seed)
     algo = make_algo(args.algo, args.steps, args.device)
 
     history = []
@@ -148,6 +180,8 @@ def main() -> int:
                      "python": platform.python_version()},
         "threads": {"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
         "command": " ".join(sys.argv),
+        "wall_budget_s": args.wall_seconds,
+        "calibration": calibration,
     }
     (out / "train.json").write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
     print(json.dumps({k: record[k] for k in ("algo", "seed", "steps", "train_wall_s", "steps_per_s",
