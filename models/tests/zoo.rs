@@ -52,5 +52,12 @@ fn every_shipped_model_loads_and_documents_its_provenance() {
             !m.notes.is_empty(),
             "{name}: manifest notes say where it came from"
         );
+        // Planner defaults change what its episodes do: the card says which and why.
+        for key in m.planner.keys() {
+            assert!(
+                card.contains(key.as_str()),
+                "{name}: the model card explains planner.{key}"
+            );
+        }
     }
 }
