@@ -86,3 +86,40 @@ fn prebuild_depth_zero_or_above_depth_means_all_levels() {
         (3, 3, 2)
     );
 }
+
+#[test]
+fn a_decision_cut_during_full_pre_construction_answers_from_the_root_level() {
+    use lmap_planner::{Compat, Evaluator, Poll};
+    let mut ev = WorldEvaluator::new(RandomWorld::new(spec(), 5));
+    let config = PlannerConfig {
+        compat: Compat::Official,
+        depth: 3,
+        prebuild_depth: 0,
+        ..Default::default()
+    };
+    let mut search = EpisodeSearch::new(spec(), config, 1).unwrap();
+    search.begin_decision(&[0.5, -0.25], None, None, 1).unwrap();
+    let (mut before_root_level, mut from_root_level) = (0, 0);
+    let mut poll = search.poll(None).unwrap();
+    while let Poll::NeedModel(req) = poll {
+        // The root is expanded once every level is built; the search's own calls come after.
+        if !search.can_fall_back() {
+            break;
+        }
+        match search.best_so_far() {
+            None => {
+                assert_eq!(from_root_level, 0, "an answer, once there, stays");
+                before_root_level += 1;
+            }
+            Some(d) => {
+                assert!(search.has_answer());
+                assert!(d.action.iter().all(|a| a.is_finite()));
+                from_root_level += 1;
+            }
+        }
+        poll = search.poll(Some(ev.evaluate(&req).unwrap())).unwrap();
+    }
+    // Codes, outcomes and the decode of the root, then the deeper levels' requests.
+    assert_eq!(before_root_level, 3);
+    assert!(from_root_level > 0, "the deeper levels took no model call");
+}

@@ -30,7 +30,7 @@ use crate::config::{PlannerConfig, PlannerMode};
 use crate::error::PlannerError;
 use crate::model::{Evaluator, ModelRequest, ModelResponse, ModelSpec};
 use crate::sampling;
-use crate::store::{StateStore, TableStore};
+use crate::store::{EntryId, StateStore, TableStore};
 use crate::tree::{Tree, TreeSnapshot};
 
 use expansion::{expect_decoded, expect_probs, Level, EXPANSION_REQUESTS};
@@ -356,14 +356,15 @@ impl EpisodeSearch {
         s.len() == obs.len() && s.iter().zip(obs).all(|(a, b)| a.to_bits() == b.to_bits())
     }
 
-    /// The decision the search would return now (the most visited root code so far, its cached
-    /// macro decoded at the root state), or None before the root is expanded. Does not change
-    /// the search.
+    /// The decision the search would return now, or None before anything at the root is
+    /// decoded: the most visited root code so far, its cached macro decoded at the root state;
+    /// before the root is expanded (a decision cut during `compat = official`'s full
+    /// pre-construction, or during a root expansion's later stages), the best kept code of the
+    /// root state's decoded table by q. Does not change the search.
     pub fn best_so_far(&self) -> Option<Decision> {
         let tree = self.current_tree()?;
-        let c = decide::best_root_child(tree)?;
-        let ch = &tree.chances[c as usize];
-        let m = self.tables.macro0(ch.entry).to_vec();
+        let (entry, q) = self.answer_entry(tree)?;
+        let m = self.tables.macro0(entry).to_vec();
         let mut stats = self
             .current_ctx()
             .map(|c| decide::final_stats(c, self.clock.now()))
@@ -372,17 +373,38 @@ impl EpisodeSearch {
         Some(Decision {
             action: m[..self.spec.act_dim].to_vec(),
             macro_actions: m,
-            code: self.tables.e_code[ch.entry as usize],
-            expected_return: ch.q as f32,
+            code: self.tables.e_code[entry as usize],
+            expected_return: q as f32,
             stats,
         })
     }
 
-    /// Whether [`EpisodeSearch::best_so_far`] has an answer (the root is expanded), without
-    /// building it.
+    /// Whether [`EpisodeSearch::best_so_far`] has an answer, without building it.
     pub fn has_answer(&self) -> bool {
         self.current_tree()
-            .is_some_and(|t| decide::best_root_child(t).is_some())
+            .is_some_and(|t| self.answer_entry(t).is_some())
+    }
+
+    /// The root code [`EpisodeSearch::best_so_far`] answers with, and its value.
+    fn answer_entry(&self, tree: &Tree) -> Option<(EntryId, f64)> {
+        if let Some(c) = decide::best_root_child(tree) {
+            let ch = &tree.chances[c as usize];
+            return Some((ch.entry, ch.q));
+        }
+        // The root's table belongs to this decision's observation only while it is in progress.
+        if !matches!(self.phase, Phase::Tree { .. }) {
+            return None;
+        }
+        let table = self
+            .tables
+            .table_of(tree.decisions[tree.root as usize].state)?;
+        let disc = (self.config.tree_discount as f64).powi(self.spec.macro_len as i32);
+        let penalty = self.config.support_penalty as f64;
+        self.tables
+            .kept_of(table)
+            .iter()
+            .map(|&e| (e, self.tables.q(e, disc, penalty)))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
     }
 
     /// Advances the decision. Pass None on the first call after `begin_decision`, then the
