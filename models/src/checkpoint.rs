@@ -213,9 +213,10 @@ impl Manifest {
         self.planner_defaults().map(|_| ())
     }
 
-    /// The planner settings of this model's episodes over the planner defaults: every key of
-    /// `planner` known and parsing, the result in range for this model. The server applies the
-    /// same keys over its own `[planner]` section; neither check depends on that base.
+    /// The planner settings of this model's episodes over the planner defaults (their sample
+    /// sizes capped at the codebook): every key of `planner` known and parsing, the result in
+    /// range for this model. The server applies the same keys over its own `[planner]` section;
+    /// the first two checks do not depend on that base.
     pub fn planner_defaults(&self) -> Result<lmap_planner::PlannerConfig, ModelError> {
         let spec = lmap_planner::ModelSpec {
             obs_dim: self.shape.obs_dim,
@@ -223,7 +224,16 @@ impl Manifest {
             macro_len: self.shape.macro_len,
             codebook_size: self.model.codebook_size,
         };
-        let c = lmap_planner::PlannerConfig::default()
+        // The defaults' sample sizes shrunk to a small codebook, so that only the section's own
+        // values can be out of range for this model.
+        let k = self.model.codebook_size.max(1) as u32;
+        let base = lmap_planner::PlannerConfig::default();
+        let base = lmap_planner::PlannerConfig {
+            root_candidates: base.root_candidates.min(k),
+            codes_per_state: base.codes_per_state.min(k),
+            ..base
+        };
+        let c = base
             .overlay(&self.planner)
             .map_err(|e| ModelError::Checkpoint(format!("planner.{}: {}", e.key, e.reason)))?;
         c.validate(&spec)
