@@ -134,8 +134,8 @@ fn buckets(max: usize) -> Vec<usize> {
     v
 }
 
-/// One forward pass per request kind and bucket, on distinct rows; returns the time of one round
-/// (all four kinds) at [`WARMUP_TYPICAL_ROWS`] rows (the seed of the deadline margin).
+/// One forward pass per request kind and bucket; returns the time of one round (all four kinds)
+/// at the largest bucket (the initial deadline margin).
 fn warmup(
     ev: &mut dyn Evaluator,
     spec: &ModelSpec,
@@ -148,23 +148,9 @@ fn warmup(
     };
     let t0 = Instant::now();
     let mut round = Duration::ZERO;
-    // The margin's seed is a round at a root expansion's size (the paper's M·N = 64 rows), the
-    // typical pass of a decision: a round at the largest bucket would hold up to half a 100 ms
-    // budget back from the first decisions.
-    let typical = buckets(max)
-        .into_iter()
-        .filter(|&b| b <= WARMUP_TYPICAL_ROWS)
-        .max()
-        .unwrap_or(1);
     for b in buckets(max) {
-        // Distinct rows: the engine evaluates each distinct row once, so rows of zeros would
-        // time a pass of one row (3.5 ms for every bucket) and warm no larger shape.
-        let states: Vec<f32> = (0..b * spec.obs_dim)
-            .map(|i| (i as f32 * 0.37).sin())
-            .collect();
-        let codes: Vec<u32> = (0..b)
-            .map(|i| (i % spec.codebook_size.max(1)) as u32)
-            .collect();
+        let states = vec![0.0f32; b * spec.obs_dim];
+        let codes = vec![0u32; b];
         let reqs = [
             ModelRequest::CodeProbs {
                 states: states.clone(),
@@ -188,22 +174,11 @@ fn warmup(
         for r in &reqs {
             ev.evaluate(r).map_err(|e| e.to_string())?;
         }
-        if b == typical {
-            round = t.elapsed();
-        }
+        round = t.elapsed();
     }
-    tracing::info!(
-        seconds = t0.elapsed().as_secs_f64(),
-        buckets = ?buckets(max),
-        typical_rows = typical,
-        typical_round_ms = round.as_secs_f64() * 1e3,
-        "warm-up done"
-    );
+    tracing::info!(seconds = t0.elapsed().as_secs_f64(), buckets = ?buckets(max), "warm-up done");
     Ok(round)
 }
-
-/// Rows of the warm-up round that seeds the deadline margin.
-const WARMUP_TYPICAL_ROWS: usize = 64;
 
 fn kind_label(k: RequestKind) -> &'static str {
     match k {
