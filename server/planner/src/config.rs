@@ -198,6 +198,12 @@ pub fn parse_sets(
 }
 
 impl PlannerConfig {
+    /// γ^L: the discount of one macro action of `macro_len` steps (outcome returns and every
+    /// backup level use it).
+    pub fn macro_discount(&self, macro_len: usize) -> f64 {
+        (self.tree_discount as f64).powi(macro_len as i32)
+    }
+
     /// This config with the values of `set` (serialized field names, their serde values) in
     /// place of its own: the one way a partial planner config is applied (the server's
     /// `--planner KEY=VALUE`, a model manifest's `planner` defaults). Keys are applied in order

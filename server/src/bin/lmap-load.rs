@@ -17,6 +17,10 @@
 //!
 //! Observations are drawn around the checkpoint's observation mean (no environment), so every
 //! decision starts a cold tree.
+//!
+//! The load generator (the episodes' tasks and their gRPC client) runs on a runtime of its own,
+//! on threads named `load-client`, so that each cell can say what CPU it took beside the planner
+//! threads' and the server's (per-thread times from /proc/self/task: Linux).
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -94,6 +98,66 @@ struct Cell {
     server_over: f64,
     /// Error codes seen, with counts.
     codes: std::collections::BTreeMap<String, usize>,
+    /// CPU seconds this cell took, by role.
+    cpu: CpuSplit,
+}
+
+/// CPU seconds of this process's threads, by role.
+#[derive(Debug, Clone, Copy, Default)]
+struct CpuSplit {
+    /// The planner threads (`lmap-planner-N`): searches and forward passes.
+    planner: f64,
+    /// The load generator's runtime (`load-client`): the episodes' tasks and their gRPC client.
+    load: f64,
+    /// Every other thread: the server's gRPC runtime, above all.
+    server: f64,
+}
+
+/// Threads of the load generator's runtime.
+const LOAD_THREAD: &str = "load-client";
+
+impl CpuSplit {
+    /// The CPU time of every live thread of this process so far (user + system).
+    fn now() -> anyhow::Result<Self> {
+        // SAFETY: sysconf has no preconditions.
+        let tick = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+        let mut split = Self::default();
+        for task in std::fs::read_dir("/proc/self/task").context("/proc/self/task")? {
+            // A thread may end between the listing and the read: it no longer counts.
+            let Ok(stat) = std::fs::read_to_string(task?.path().join("stat")) else {
+                continue;
+            };
+            // `pid (comm) state ...`: comm may hold spaces and parentheses; utime and stime are
+            // the 12th and 13th fields after it.
+            let (Some(open), Some(close)) = (stat.find('('), stat.rfind(')')) else {
+                continue;
+            };
+            let comm = &stat[open + 1..close];
+            let fields: Vec<&str> = stat[close + 1..].split_whitespace().collect();
+            let ticks = |i: usize| fields.get(i).and_then(|f| f.parse::<f64>().ok()).unwrap_or(0.0);
+            let secs = (ticks(11) + ticks(12)) / tick;
+            if comm.starts_with("lmap-planner") {
+                split.planner += secs;
+            } else if comm.starts_with(LOAD_THREAD) {
+                split.load += secs;
+            } else {
+                split.server += secs;
+            }
+        }
+        Ok(split)
+    }
+
+    fn since(self, before: Self) -> Self {
+        Self {
+            planner: self.planner - before.planner,
+            load: self.load - before.load,
+            server: self.server - before.server,
+        }
+    }
+
+    fn total(self) -> f64 {
+        self.planner + self.load + self.server
+    }
 }
 
 fn pct(v: &[f64], p: f64) -> f64 {
@@ -116,6 +180,7 @@ fn metric(text: &str, name: &str) -> f64 {
 /// per distinct entry of `group` (the index of each episode's group).
 #[allow(clippy::too_many_arguments)]
 async fn run_episodes(
+    load_rt: &tokio::runtime::Handle,
     client: &PlannerClient<tonic::transport::Channel>,
     loads: &[(usize, Load)],
     groups: usize,
@@ -146,7 +211,7 @@ async fn run_episodes(
         let mut c = client.clone();
         let (id, out, group, load) = (id.clone(), out.clone(), *group, load.clone());
         let (mean, std) = (mean.to_vec(), std.to_vec());
-        tasks.push(tokio::spawn(async move {
+        tasks.push(load_rt.spawn(async move {
             let mut rng = ChaCha8Rng::seed_from_u64(1000 + i as u64);
             let mut local = Cell::default();
             while Instant::now() < until {
@@ -216,6 +281,7 @@ async fn run_episodes(
 /// `n` normal episodes (and the heavy ones): (normal, heavy) cells, with the merged passes'
 /// mean rows and searches in the normal one.
 async fn cell(
+    load_rt: &tokio::runtime::Handle,
     client: &PlannerClient<tonic::transport::Channel>,
     n: usize,
     args: &Args,
@@ -242,7 +308,9 @@ async fn cell(
         .chain(std::iter::repeat_n((1, heavy), args.heavy))
         .collect();
     let before = handle.render();
-    let cells = run_episodes(client, &loads, 2, args.seconds, mean, std, tag).await?;
+    let cpu = CpuSplit::now()?;
+    let cells = run_episodes(load_rt, client, &loads, 2, args.seconds, mean, std, tag).await?;
+    let cpu = CpuSplit::now()?.since(cpu);
     let after = handle.render();
     let d = |name: &str| metric(&after, name) - metric(&before, name);
     let (mut o, h) = (cells[0].clone(), cells[1].clone());
@@ -250,6 +318,7 @@ async fn cell(
     o.rows_per_pass = d(&format!("{}_sum", m::BATCH_ROWS)) / passes.max(1.0);
     o.searches_per_pass = d(&format!("{}_sum", m::BATCH_REQUESTS)) / passes.max(1.0);
     o.server_over = d(m::DEADLINE_OVERRUNS);
+    o.cpu = cpu;
     Ok((o, h))
 }
 
@@ -257,6 +326,13 @@ async fn cell(
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let handle = m::install().context("metrics recorder")?;
+    // The load generator's own runtime, so that its CPU is told apart from the server's.
+    let load_rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name(LOAD_THREAD)
+        .enable_all()
+        .build()
+        .context("the load generator's runtime")?;
     let mut results = Vec::new();
     let mut heavy = Vec::new();
     let mut thread_counts = args.planner_threads.clone();
@@ -266,7 +342,7 @@ async fn main() -> anyhow::Result<()> {
     thread_counts.dedup();
     for &threads in &thread_counts {
         for batching in [true, false] {
-            let (r, h) = run_server(&args, threads, batching, &handle).await?;
+            let (r, h) = run_server(load_rt.handle(), &args, threads, batching, &handle).await?;
             results.extend(r);
             heavy.extend(h);
         }
@@ -281,12 +357,13 @@ async fn main() -> anyhow::Result<()> {
             args.heavy, args.heavy_budget_ms
         );
     }
-    println!("| threads | batching | episodes | decisions/s | iterations/s | p50 ms | p99 ms | rows/pass | searches/pass | budget-cut | prior fallback | overrun | server overrun | errors |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("CPU: cores busy during the cell (CPU seconds per second) in the planner threads, the server's other threads (gRPC) and the load generator; `load share`: the load generator's part of the process's CPU");
+    println!("| threads | batching | episodes | decisions/s | iterations/s | p50 ms | p99 ms | rows/pass | searches/pass | budget-cut | prior fallback | overrun | server overrun | errors | CPU planner / server / load | load share |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (t, b, n, c) in &results {
         let dn = c.decisions.max(1) as f64;
         println!(
-            "| {} | {} | {} | {:.1} | {:.0} | {:.2} | {:.2} | {:.1} | {:.2} | {:.1}% | {:.1}% | {:.2}% | {:.2}% | {}{} |",
+            "| {} | {} | {} | {:.1} | {:.0} | {:.2} | {:.2} | {:.1} | {:.2} | {:.1}% | {:.1}% | {:.2}% | {:.2}% | {}{} | {:.2} / {:.2} / {:.2} | {:.1}% |",
             t,
             if *b { "on" } else { "off" },
             n,
@@ -305,7 +382,11 @@ async fn main() -> anyhow::Result<()> {
                 String::new()
             } else {
                 format!(" {:?}", c.codes)
-            }
+            },
+            c.cpu.planner / c.secs,
+            c.cpu.server / c.secs,
+            c.cpu.load / c.secs,
+            100.0 * c.cpu.load / c.cpu.total().max(1e-9)
         );
     }
     if args.heavy > 0 {
@@ -353,6 +434,8 @@ async fn main() -> anyhow::Result<()> {
             }
         }
     }
+    // Dropping a runtime inside another's async context panics.
+    load_rt.shutdown_background();
     Ok(())
 }
 
@@ -361,6 +444,7 @@ type Cells = Vec<(u32, bool, usize, Cell)>;
 
 /// One server (`threads` planner threads, batching on or off) driven at every concurrency.
 async fn run_server(
+    load_rt: &tokio::runtime::Handle,
     args: &Args,
     threads: u32,
     batching: bool,
@@ -386,14 +470,14 @@ async fn run_server(
         .max(args.heavy_budget_ms);
     let running = server::spawn(cfg, backend).await?;
     running.ready().await;
-    let ch = tonic::transport::Channel::from_shared(format!("http://{}", running.addr))?
-        .connect()
-        .await?;
+    // Connected from the load generator's runtime: the channel's connection task runs there.
+    let endpoint = tonic::transport::Channel::from_shared(format!("http://{}", running.addr))?;
+    let ch = load_rt.spawn(async move { endpoint.connect().await }).await??;
     let client = PlannerClient::new(ch);
     let tag = if batching { "on" } else { "off" };
     let (mut results, mut heavy) = (Vec::new(), Vec::new());
     for &n in &args.episodes {
-        let (c, h) = cell(&client, n, args, &norm.mean, &norm.std, handle, tag).await?;
+        let (c, h) = cell(load_rt, &client, n, args, &norm.mean, &norm.std, handle, tag).await?;
         eprintln!(
             "{threads} threads, batching {tag:>3}, episodes {n:>3}: {:.1} decisions/s",
             c.decisions as f64 / c.secs

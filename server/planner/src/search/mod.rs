@@ -398,7 +398,7 @@ impl EpisodeSearch {
         let table = self
             .tables
             .table_of(tree.decisions[tree.root as usize].state)?;
-        let disc = (self.config.tree_discount as f64).powi(self.spec.macro_len as i32);
+        let disc = self.config.macro_discount(self.spec.macro_len);
         let penalty = self.config.support_penalty as f64;
         self.tables
             .kept_of(table)

@@ -63,7 +63,7 @@ pub(super) enum Resolved {
 impl Walk<'_> {
     /// γ^L.
     pub(super) fn disc(&self) -> f64 {
-        (self.config.tree_discount as f64).powi(self.spec.macro_len as i32)
+        self.config.macro_discount(self.spec.macro_len)
     }
 
     /// Ends pre-construction with `levels` levels available; the leaf rounds start.
