@@ -179,9 +179,14 @@ fn metric(text: &str, name: &str) -> f64 {
 /// One episode per entry of `loads`, all at once, Act back to back until `until`; one [`Cell`]
 /// per distinct entry of `group` (the index of each episode's group).
 #[allow(clippy::too_many_arguments)]
+/// The load generator: its runtime and its client of the server under test.
+struct Driver {
+    rt: tokio::runtime::Handle,
+    client: PlannerClient<tonic::transport::Channel>,
+}
+
 async fn run_episodes(
-    load_rt: &tokio::runtime::Handle,
-    client: &PlannerClient<tonic::transport::Channel>,
+    driver: &Driver,
     loads: &[(usize, Load)],
     groups: usize,
     seconds: f64,
@@ -189,7 +194,7 @@ async fn run_episodes(
     std: &[f32],
     tag: &str,
 ) -> anyhow::Result<Vec<Cell>> {
-    let mut c = client.clone();
+    let mut c = driver.client.clone();
     let mut ids = Vec::new();
     for (i, (_, load)) in loads.iter().enumerate() {
         let id = format!("{tag}-{}-{i}", loads.len());
@@ -208,10 +213,10 @@ async fn run_episodes(
     let until = t0 + Duration::from_secs_f64(seconds);
     let mut tasks = Vec::new();
     for (i, (id, (group, load))) in ids.iter().zip(loads).enumerate() {
-        let mut c = client.clone();
+        let mut c = driver.client.clone();
         let (id, out, group, load) = (id.clone(), out.clone(), *group, load.clone());
         let (mean, std) = (mean.to_vec(), std.to_vec());
-        tasks.push(load_rt.spawn(async move {
+        tasks.push(driver.rt.spawn(async move {
             let mut rng = ChaCha8Rng::seed_from_u64(1000 + i as u64);
             let mut local = Cell::default();
             while Instant::now() < until {
@@ -281,8 +286,7 @@ async fn run_episodes(
 /// `n` normal episodes (and the heavy ones): (normal, heavy) cells, with the merged passes'
 /// mean rows and searches in the normal one.
 async fn cell(
-    load_rt: &tokio::runtime::Handle,
-    client: &PlannerClient<tonic::transport::Channel>,
+    driver: &Driver,
     n: usize,
     args: &Args,
     mean: &[f32],
@@ -309,7 +313,7 @@ async fn cell(
         .collect();
     let before = handle.render();
     let cpu = CpuSplit::now()?;
-    let cells = run_episodes(load_rt, client, &loads, 2, args.seconds, mean, std, tag).await?;
+    let cells = run_episodes(driver, &loads, 2, args.seconds, mean, std, tag).await?;
     let cpu = CpuSplit::now()?.since(cpu);
     let after = handle.render();
     let d = |name: &str| metric(&after, name) - metric(&before, name);
@@ -473,11 +477,14 @@ async fn run_server(
     // Connected from the load generator's runtime: the channel's connection task runs there.
     let endpoint = tonic::transport::Channel::from_shared(format!("http://{}", running.addr))?;
     let ch = load_rt.spawn(async move { endpoint.connect().await }).await??;
-    let client = PlannerClient::new(ch);
+    let driver = Driver {
+        rt: load_rt.clone(),
+        client: PlannerClient::new(ch),
+    };
     let tag = if batching { "on" } else { "off" };
     let (mut results, mut heavy) = (Vec::new(), Vec::new());
     for &n in &args.episodes {
-        let (c, h) = cell(load_rt, &client, n, args, &norm.mean, &norm.std, handle, tag).await?;
+        let (c, h) = cell(&driver, n, args, &norm.mean, &norm.std, handle, tag).await?;
         eprintln!(
             "{threads} threads, batching {tag:>3}, episodes {n:>3}: {:.1} decisions/s",
             c.decisions as f64 / c.secs
