@@ -47,7 +47,10 @@ pub struct TrainingRecord {
     pub learning_rate: f64,
     /// The last logged value of every loss term.
     pub final_losses: BTreeMap<String, f64>,
+    /// Training throughput of the last invocation (a resumed run's own rate).
     pub tokens_per_second: f64,
+    /// Wall-clock seconds that training the recorded steps took, summed over the invocations
+    /// that resumed it (the compute budget a baseline is given: `baselines/run_queue.sh`).
     pub wall_seconds: f64,
 }
 

@@ -252,6 +252,9 @@ struct Progress {
     /// Step the run (or its resumption) started at.
     start: u64,
     began: Instant,
+    /// Wall-clock seconds of the invocations before this one, up to the step it resumed
+    /// (the time a killed run spent past its last checkpoint is redone, so it is not counted).
+    earlier_seconds: f64,
     tokens_per_step: f64,
 }
 
@@ -274,7 +277,7 @@ impl Progress {
             learning_rate: cfg.learning_rate,
             final_losses: last.clone(),
             tokens_per_second: (done - self.start) as f64 * self.tokens_per_step / wall,
-            wall_seconds: wall,
+            wall_seconds: self.earlier_seconds + wall,
         }
     }
 }
@@ -719,6 +722,11 @@ impl<'a> Run<'a> {
         }
         let committed = committed_record.map(|r| r.steps);
         let resumed = meta.step;
+        let earlier_seconds = if resumed > 0 {
+            meta.record.wall_seconds
+        } else {
+            0.0
+        };
         // Nothing is created in `dir` before the checks above passed.
         let state_dir = dir.join(TRAIN_STATE_DIR);
         std::fs::create_dir_all(&state_dir)
@@ -744,6 +752,7 @@ impl<'a> Run<'a> {
             progress: Progress {
                 start: resumed,
                 began: Instant::now(),
+                earlier_seconds,
                 tokens_per_step,
             },
         })

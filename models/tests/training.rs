@@ -376,6 +376,25 @@ fn killed_anywhere_a_run_resumes_to_the_uninterrupted_result() {
 }
 
 #[test]
+fn a_resumed_runs_wall_clock_counts_every_invocation() {
+    // The equal-compute baselines get the recorded wall-clock as their budget: a resumed run
+    // that recorded only its last invocation would hand them a fraction of its training.
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path());
+    let dir = tmp.path().join("ckpt");
+    let wall = || read_manifest(&dir).unwrap().vqvae.unwrap().wall_seconds;
+    ok(&strs(&vqvae_args(&data, &dir, 30, 10)));
+    let thirty = wall();
+    // One more step in a second invocation: its own time is a small part of the 30 steps'.
+    ok(&strs(&vqvae_args(&data, &dir, 31, 10)));
+    let resumed = wall();
+    assert!(
+        thirty > 0.0 && resumed > thirty,
+        "wall_seconds: {thirty} after 30 steps, {resumed} after resuming to 31"
+    );
+}
+
+#[test]
 fn metrics_are_logged_once_per_step_and_the_served_weights_have_the_best_validation_loss() {
     let tmp = tempfile::tempdir().unwrap();
     let data = dataset(tmp.path());
