@@ -134,7 +134,12 @@ impl CpuSplit {
             };
             let comm = &stat[open + 1..close];
             let fields: Vec<&str> = stat[close + 1..].split_whitespace().collect();
-            let ticks = |i: usize| fields.get(i).and_then(|f| f.parse::<f64>().ok()).unwrap_or(0.0);
+            let ticks = |i: usize| {
+                fields
+                    .get(i)
+                    .and_then(|f| f.parse::<f64>().ok())
+                    .unwrap_or(0.0)
+            };
             let secs = (ticks(11) + ticks(12)) / tick;
             if comm.starts_with("lmap-planner") {
                 split.planner += secs;
@@ -476,7 +481,9 @@ async fn run_server(
     running.ready().await;
     // Connected from the load generator's runtime: the channel's connection task runs there.
     let endpoint = tonic::transport::Channel::from_shared(format!("http://{}", running.addr))?;
-    let ch = load_rt.spawn(async move { endpoint.connect().await }).await??;
+    let ch = load_rt
+        .spawn(async move { endpoint.connect().await })
+        .await??;
     let driver = Driver {
         rt: load_rt.clone(),
         client: PlannerClient::new(ch),
