@@ -217,8 +217,8 @@ struct Loop<'a> {
     thread: String,
     /// The `model` label of this thread's metrics: the served model's name.
     model: String,
-    /// The last [`LOOP_WINDOW`] loops' times, seconds: a fallback must come before the slow
-    /// loops too, so it is judged at their 90th percentile.
+    /// The last [`LOOP_WINDOW`] loops' times, seconds: an early answer or a fallback must come
+    /// before the slow loops too, so both are judged at the slowest of them.
     recent_loops: std::collections::VecDeque<f64>,
     /// This thread's `lmap_planner_queue_depth`, lowered as each job is taken.
     queue_depth: metrics::Gauge,
@@ -462,19 +462,21 @@ impl Loop<'_> {
 
     /// Answers now, with their best decision so far, the searches whose pending request cannot
     /// be served before their hard deadline: the rows that go before it in the passes (by
-    /// priority and deadline, the same kind) and its own take that many loops of the recent
-    /// loop time. The decision would be the same at the deadline; now, it is on time and its
-    /// rows go to searches that can still use them. A search without an answer yet whose root
-    /// would not be expanded a loop before its deadline (its pending request, then one loop per
-    /// call left, counted at the recent loops' 90th percentile), on a thread it shares, falls back to the prior's answer, two one-row calls, instead of answering
+    /// priority and deadline, the same kind) and its own take that many loops, each as long as
+    /// the slowest recent loop. The decision would be the same at the deadline; now, it is on
+    /// time and its rows go to searches that can still use them. (Judged at the mean loop, 5 % of
+    /// the decisions of 64 episodes on two threads were late on the server: loops vary with the
+    /// kinds pending, and the deadline falls in the long ones; lmap-load, AMD EPYC.) A search
+    /// without an answer yet whose root would not be expanded a loop before its deadline (its
+    /// pending request, then one loop per call left, counted the same way), on a thread it
+    /// shares, falls back to the prior's answer, two one-row calls, instead of answering
     /// DEADLINE_EXCEEDED at the deadline. Nothing is judged before a loop is timed (a warm-up
     /// round at the largest batch is no loop time: it made a lone episode fall back).
     fn answer_the_unreachable(&mut self, now: Instant) {
         let Some(loop_secs) = self.loop_secs else {
             return;
         };
-        let slow_secs = self.slow_loop_secs().max(loop_secs);
-        let loops = |n: usize| Duration::from_secs_f64((n as f64 * loop_secs).min(1e6));
+        let slow_secs = self.slowest_loop_secs().max(loop_secs);
         let slow_loops = |n: usize| Duration::from_secs_f64((n as f64 * slow_secs).min(1e6));
         let (ids, wants) = self.pending();
         let max_rows = self.pass_rows();
@@ -497,18 +499,16 @@ impl Loop<'_> {
             } else {
                 (rows_ahead + p.remaining()).div_ceil(max_rows)
             };
-            let finish = now + loops(n);
             let Some(search) = self.active[ids[k]].job().map(|j| &j.search) else {
                 continue;
             };
             if search.has_answer() {
-                if finish > p.deadline {
+                if now + slow_loops(n) > p.deadline {
                     early.push(ids[k]); // its rows leave the queue
                     continue;
                 }
             } else if shared && search.can_fall_back() {
-                // Judged at slow loops: falling back late is an error, early only a shallower
-                // answer.
+                // Falling back late is an error, early only a shallower answer.
                 let answer = now + slow_loops(n + search.requests_to_answer().saturating_sub(1));
                 if answer + slow_loops(1) > p.deadline {
                     fall_back.push(ids[k]); // so do these
@@ -544,14 +544,9 @@ impl Loop<'_> {
         }
     }
 
-    /// The 90th percentile of the recent loops' times, seconds (0 before the first).
-    fn slow_loop_secs(&self) -> f64 {
-        let mut v: Vec<f64> = self.recent_loops.iter().copied().collect();
-        if v.is_empty() {
-            return 0.0;
-        }
-        v.sort_by(f64::total_cmp);
-        v[(v.len() * 9 / 10).min(v.len() - 1)]
+    /// The slowest of the recent loops' times, seconds (0 before the first).
+    fn slowest_loop_secs(&self) -> f64 {
+        self.recent_loops.iter().copied().fold(0.0, f64::max)
     }
 
     fn done(&mut self, mut h: Held, d: Decision, cut: Cut) {
