@@ -218,7 +218,7 @@ struct Loop<'a> {
     /// The `model` label of this thread's metrics: the served model's name.
     model: String,
     /// The last [`LOOP_WINDOW`] loops' times, seconds: an early answer or a fallback must come
-    /// before the slow loops too, so both are judged at the slowest of them.
+    /// before the slow loops too, so both are judged at their 90th percentile.
     recent_loops: std::collections::VecDeque<f64>,
     /// This thread's `lmap_planner_queue_depth`, lowered as each job is taken.
     queue_depth: metrics::Gauge,
@@ -228,6 +228,9 @@ struct Loop<'a> {
 
 /// Loops in [`Loop::recent_loops`].
 const LOOP_WINDOW: usize = 64;
+
+/// Loops timed before their 90th percentile counts (then at most one of every ten may stall).
+const PERCENTILE_LOOPS: usize = 16;
 
 /// Weight of the newest loop in [`Loop::loop_secs`].
 const LOOP_ALPHA: f64 = 0.1;
@@ -462,11 +465,12 @@ impl Loop<'_> {
 
     /// Answers now, with their best decision so far, the searches whose pending request cannot
     /// be served before their hard deadline: the rows that go before it in the passes (by
-    /// priority and deadline, the same kind) and its own take that many loops, each as long as
-    /// the slowest recent loop. The decision would be the same at the deadline; now, it is on
-    /// time and its rows go to searches that can still use them. (Judged at the mean loop, 5 % of
-    /// the decisions of 64 episodes on two threads were late on the server: loops vary with the
-    /// kinds pending, and the deadline falls in the long ones; lmap-load, AMD EPYC.) A search
+    /// priority and deadline, the same kind) and its own take that many loops, each at the
+    /// recent loops' 90th percentile on a shared thread (at their mean for a lone search). The
+    /// decision would be the same at the deadline; now, it is on time and its rows go to
+    /// searches that can still use them. (Judged at the mean loop, 5 % of the decisions of 64
+    /// episodes on two threads were late on the server: loops vary with the kinds pending, and
+    /// the deadline falls in the long ones; lmap-load, AMD EPYC.) A search
     /// without an answer yet whose root would not be expanded a loop before its deadline (its
     /// pending request, then one loop per call left, counted the same way), on a thread it
     /// shares, falls back to the prior's answer, two one-row calls, instead of answering
@@ -476,7 +480,8 @@ impl Loop<'_> {
         let Some(loop_secs) = self.loop_secs else {
             return;
         };
-        let slow_secs = self.slowest_loop_secs().max(loop_secs);
+        let slow_secs = self.slow_loop_secs().max(loop_secs);
+        let loops = |n: usize| Duration::from_secs_f64((n as f64 * loop_secs).min(1e6));
         let slow_loops = |n: usize| Duration::from_secs_f64((n as f64 * slow_secs).min(1e6));
         let (ids, wants) = self.pending();
         let max_rows = self.pass_rows();
@@ -485,7 +490,9 @@ impl Loop<'_> {
         let (mut early, mut fall_back) = (Vec::new(), Vec::new());
         // Alone, a search's loops are its own calls: the recent loop times (its own big levels
         // and rounds among them) say nothing of its root's next, small calls, and no other
-        // search would get the rows it gives up.
+        // search would get the rows it gives up. So a lone search is judged at the mean loop and
+        // never falls back (at the slow loops, a lone 500 ms decision of the debug build answered
+        // after 90 ms with no iteration).
         let shared = self.active.len() > 1;
         let (mut kind, mut rows_ahead, mut ahead) = (None, 0usize, 0usize);
         for &k in &order {
@@ -503,7 +510,8 @@ impl Loop<'_> {
                 continue;
             };
             if search.has_answer() {
-                if now + slow_loops(n) > p.deadline {
+                let finish = now + if shared { slow_loops(n) } else { loops(n) };
+                if finish > p.deadline {
                     early.push(ids[k]); // its rows leave the queue
                     continue;
                 }
@@ -544,9 +552,16 @@ impl Loop<'_> {
         }
     }
 
-    /// The slowest of the recent loops' times, seconds (0 before the first).
-    fn slowest_loop_secs(&self) -> f64 {
-        self.recent_loops.iter().copied().fold(0.0, f64::max)
+    /// The 90th percentile of the recent loops' times, seconds, once [`PERCENTILE_LOOPS`] are
+    /// timed (0 before: the mean alone). Not the slowest, and not over a few loops, where it is
+    /// the slowest: one stalled loop would make every search answer early for many loops after.
+    fn slow_loop_secs(&self) -> f64 {
+        if self.recent_loops.len() < PERCENTILE_LOOPS {
+            return 0.0;
+        }
+        let mut v: Vec<f64> = self.recent_loops.iter().copied().collect();
+        v.sort_by(f64::total_cmp);
+        v[(v.len() * 9 / 10).min(v.len() - 1)]
     }
 
     fn done(&mut self, mut h: Held, d: Decision, cut: Cut) {
