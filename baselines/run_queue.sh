@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Train, export and evaluate the baseline runs one at a time (one core), skipping finished ones.
 # Usage: bash baselines/run_queue.sh DATASET_NAME "algo:seed:budget ..."   (from the repository root)
-#   budget: gradient steps, or a wall-clock "NNNs" (equal compute: train_d3rlpy.py --wall-seconds)
+#   budget: gradient steps, a wall-clock "NNNs" (train_d3rlpy.py --wall-seconds) or CPU seconds "NNNcpu"
+#   (--cpu-seconds: equal compute that does not depend on the other jobs; lmap's manifest records cpu_seconds)
 #   e.g. bash baselines/run_queue.sh hopper-mod-medium "bc:0:20000 iql:0:30000 cql:0:10000"
 #        bash baselines/run_queue.sh currency-random "iql:0:1350s cql:0:1350s"   (runs go to .../iql-s0-1350s)
 set -euo pipefail
@@ -13,7 +14,10 @@ for item in $1; do
   IFS=: read -r algo seed steps <<<"$item"
   name=$algo-s$seed
   budget=(--steps "$steps")
-  if [[ $steps == *s ]]; then
+  if [[ $steps == *cpu ]]; then
+    name=$name-$steps
+    budget=(--cpu-seconds "${steps%cpu}")
+  elif [[ $steps == *s ]]; then
     name=$name-$steps
     budget=(--wall-seconds "${steps%s}")
   fi

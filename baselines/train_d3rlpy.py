@@ -9,6 +9,8 @@ Equal compute: ``--wall-seconds S`` instead of ``--steps`` trains for about S se
 training seed took on the same data). A calibration run of one epoch on the same data and config measures the
 throughput, and the run's steps are that rate times S, rounded down to whole epochs (so IQL's cosine schedule
 still ends at the last step); train.json records the budget, the calibration and the steps this gave.
+``--cpu-seconds S`` does the same with the calibration timed in this process's CPU seconds: the budget then
+does not depend on what else the machine runs (compare lmap's ``cpu_seconds`` in its manifest).
 
 Writes into --out:
   model.d3        the full d3rlpy model (config + parameters + optimizer state), d3rlpy's ``load_learnable``
@@ -92,21 +94,23 @@ def make_algo(name: str, steps: int, device: str):
     return cfg.create(device=device)
 
 
-def steps_for_wall(args: argparse.Namespace, dataset: d3rlpy.dataset.MDPDataset, out: Path) -> tuple[int, dict]:
-    """Whole epochs that fit in ``args.wall_seconds`` at the throughput of one calibration epoch (same data,
-    config and seed; its own log directory)."""
+def steps_for_budget(args: argparse.Namespace, dataset: d3rlpy.dataset.MDPDataset, out: Path,
+                     seconds: float, clock) -> tuple[int, dict]:
+    """Whole epochs that fit in ``seconds`` of ``clock`` (``time.time`` or ``time.process_time``) at the
+    throughput of one calibration epoch (same data, config and seed; its own log directory)."""
     d3rlpy.seed(args.seed)
     probe = make_algo(args.algo, args.steps_per_epoch, args.device)
     fitter = probe.fitter(dataset, n_steps=args.steps_per_epoch, n_steps_per_epoch=args.steps_per_epoch,
                           experiment_name="calibration", with_timestamp=False,
                           logger_adapter=d3rlpy.logging.FileAdapterFactory(root_dir=str(out)),
                           show_progress=False, save_interval=10**9)
-    t = time.time()
+    t = clock()
     for _ in fitter:
         pass
-    rate = args.steps_per_epoch / (time.time() - t)
-    epochs = max(1, int(args.wall_seconds * rate // args.steps_per_epoch))
-    return epochs * args.steps_per_epoch, {"steps": args.steps_per_epoch, "steps_per_s": round(rate, 2)}
+    rate = args.steps_per_epoch / (clock() - t)
+    epochs = max(1, int(seconds * rate // args.steps_per_epoch))
+    return epochs * args.steps_per_epoch, {"steps": args.steps_per_epoch, "steps_per_s": round(rate, 2),
+                                           "clock": clock.__name__}
 
 
 def main() -> int:
@@ -118,6 +122,8 @@ def main() -> int:
     budget.add_argument("--steps", type=int, help="gradient steps (multiple of --steps-per-epoch)")
     budget.add_argument("--wall-seconds", type=float,
                         help="train for about this wall-clock instead (steps set by a one-epoch calibration)")
+    budget.add_argument("--cpu-seconds", type=float,
+                        help="train for about this many CPU seconds instead (the calibration timed in CPU time)")
     ap.add_argument("--steps-per-epoch", type=int, default=1000)
     ap.add_argument("--save-interval", type=int, default=10, help="checkpoint every this many epochs")
     ap.add_argument("--out", required=True)
@@ -125,23 +131,27 @@ def main() -> int:
     args = ap.parse_args()
     if args.steps is not None and (args.steps <= 0 or args.steps % args.steps_per_epoch):
         ap.error("--steps must be a positive multiple of --steps-per-epoch")
-    if args.wall_seconds is not None and not args.wall_seconds > 0:
-        ap.error("--wall-seconds must be > 0")
+    for name in ("wall_seconds", "cpu_seconds"):
+        value = getattr(args, name)
+        if value is not None and not value > 0:
+            ap.error(f"--{name.replace('_', '-')} must be > 0")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
     dataset, obs = load_dataset(args.data)
     calibration = None
-    if args.wall_seconds is not None:
-        args.steps, calibration = steps_for_wall(args, dataset, out)
-        print(f"[{args.algo} s{args.seed}] {args.wall_seconds:.0f} s at {calibration['steps_per_s']:.1f} steps/s: "
-              f"{args.steps} steps", flush=True)
+    budget_s, clock = (args.wall_seconds, time.time) if args.wall_seconds is not None else (args.cpu_seconds,
+                                                                                             time.process_time)
+    if budget_s is not None:
+        args.steps, calibration = steps_for_budget(args, dataset, out, budget_s, clock)
+        print(f"[{args.algo} s{args.seed}] {budget_s:.0f} s ({clock.__name__}) at {calibration['steps_per_s']:.1f} "
+              f"steps/s: {args.steps} steps", flush=True)
     d3rlpy.seed(args.seed)
     algo = make_algo(args.algo, args.steps, args.device)
 
     history = []
-    t_fit = time.time()
+    t_fit, cpu_fit = time.time(), time.process_time()
     fitter = algo.fitter(
         dataset,
         n_steps=args.steps,
@@ -160,7 +170,7 @@ def main() -> int:
         losses = {k: round(float(v), 4) for k, v in metrics.items() if k.endswith("loss") or k in ("temp", "alpha")}
         print(f"[{args.algo} s{args.seed}] step {done}/{args.steps} {done / el:.1f} steps/s {losses}", flush=True)
         (out / "progress.json").write_text(json.dumps(history[-1]))
-    train_wall = time.time() - t_fit
+    train_wall, train_cpu = time.time() - t_fit, time.process_time() - cpu_fit
 
     algo.save(str(out / "model.d3"))
     meta = {"source": "d3rlpy", "algo": args.algo, "seed": args.seed, "steps": args.steps,
@@ -172,6 +182,7 @@ def main() -> int:
         "algo": args.algo, "seed": args.seed, "data": args.data, "steps": args.steps,
         "batch_size": BATCH_SIZE, "steps_per_epoch": args.steps_per_epoch,
         "train_wall_s": round(train_wall, 1), "total_wall_s": round(time.time() - t_start, 1),
+        "train_cpu_s": round(train_cpu, 1),
         "steps_per_s": round(args.steps / train_wall, 2),
         "final_epoch_metrics": final,
         "config": json.loads(algo.config.serialize()),
@@ -181,6 +192,7 @@ def main() -> int:
         "threads": {"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
         "command": " ".join(sys.argv),
         "wall_budget_s": args.wall_seconds,
+        "cpu_budget_s": args.cpu_seconds,
         "calibration": calibration,
     }
     (out / "train.json").write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")

@@ -50,8 +50,13 @@ pub struct TrainingRecord {
     /// Training throughput of the last invocation (a resumed run's own rate).
     pub tokens_per_second: f64,
     /// Wall-clock seconds that training the recorded steps took, summed over the invocations
-    /// that resumed it (the compute budget a baseline is given: `baselines/run_queue.sh`).
+    /// that resumed it.
     pub wall_seconds: f64,
+    /// CPU seconds of the same (every thread of the process; 0 in checkpoints from before it was
+    /// recorded). On a shared machine the wall-clock depends on the other jobs; this does not, so
+    /// it is the compute budget the equal-compute baselines get (`baselines/run_queue.sh`).
+    #[serde(default)]
+    pub cpu_seconds: f64,
 }
 
 /// The whole trajectories held out from training (chosen by a seeded shuffle).

@@ -105,6 +105,7 @@ pub fn tiny_manifest() -> Manifest {
         final_losses: Default::default(),
         tokens_per_second: 0.0,
         wall_seconds: 0.0,
+        cpu_seconds: 0.0,
     };
     m.vqvae = Some(record.clone());
     m.prior = Some(record);

@@ -743,6 +743,7 @@ pub fn import_official(
         final_losses: BTreeMap::from([(format!("imported from {file}"), 0.0)]),
         tokens_per_second: 0.0,
         wall_seconds: 0.0,
+        cpu_seconds: 0.0,
     };
     manifest.vqvae = Some(record(&vq.file, &vq_sha256));
     manifest.prior = Some(record(&prior.file, &prior_sha256));

@@ -247,6 +247,21 @@ fn progress_bar(cfg: &TrainConfig, start: u64, what: &str) -> ProgressBar {
     bar
 }
 
+/// CPU seconds this process has used so far, every thread (user + system).
+fn process_cpu_seconds() -> f64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `t` is a valid timespec to write; CLOCK_PROCESS_CPUTIME_ID exists on Linux.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut t) };
+    if rc == 0 {
+        t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+    } else {
+        0.0
+    }
+}
+
 /// Where a run started, to fill its [`TrainingRecord`].
 struct Progress {
     /// Step the run (or its resumption) started at.
@@ -255,6 +270,9 @@ struct Progress {
     /// Wall-clock seconds of the invocations before this one, up to the step it resumed
     /// (the time a killed run spent past its last checkpoint is redone, so it is not counted).
     earlier_seconds: f64,
+    /// The same in CPU seconds, and this process's CPU seconds when the run began.
+    earlier_cpu_seconds: f64,
+    began_cpu: f64,
     tokens_per_step: f64,
 }
 
@@ -278,6 +296,7 @@ impl Progress {
             final_losses: last.clone(),
             tokens_per_second: (done - self.start) as f64 * self.tokens_per_step / wall,
             wall_seconds: self.earlier_seconds + wall,
+            cpu_seconds: self.earlier_cpu_seconds + (process_cpu_seconds() - self.began_cpu),
         }
     }
 }
@@ -627,6 +646,7 @@ impl<'a> Run<'a> {
                 final_losses: BTreeMap::new(),
                 tokens_per_second: 0.0,
                 wall_seconds: 0.0,
+                cpu_seconds: 0.0,
             },
             validation: None,
             restarted_codes: 0,
@@ -722,10 +742,10 @@ impl<'a> Run<'a> {
         }
         let committed = committed_record.map(|r| r.steps);
         let resumed = meta.step;
-        let earlier_seconds = if resumed > 0 {
-            meta.record.wall_seconds
+        let (earlier_seconds, earlier_cpu_seconds) = if resumed > 0 {
+            (meta.record.wall_seconds, meta.record.cpu_seconds)
         } else {
-            0.0
+            (0.0, 0.0)
         };
         // Nothing is created in `dir` before the checks above passed.
         let state_dir = dir.join(TRAIN_STATE_DIR);
@@ -753,6 +773,8 @@ impl<'a> Run<'a> {
                 start: resumed,
                 began: Instant::now(),
                 earlier_seconds,
+                earlier_cpu_seconds,
+                began_cpu: process_cpu_seconds(),
                 tokens_per_step,
             },
         })

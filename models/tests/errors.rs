@@ -33,6 +33,7 @@ fn write_untrained_checkpoint(dir: &Path) -> Manifest {
         final_losses: Default::default(),
         tokens_per_second: 0.0,
         wall_seconds: 0.0,
+        cpu_seconds: 0.0,
     };
     m.vqvae = Some(record.clone());
     m.prior = Some(record);

@@ -376,21 +376,32 @@ fn killed_anywhere_a_run_resumes_to_the_uninterrupted_result() {
 }
 
 #[test]
-fn a_resumed_runs_wall_clock_counts_every_invocation() {
+fn a_resumed_runs_wall_clock_and_cpu_time_count_every_invocation() {
     // The equal-compute baselines get the recorded wall-clock as their budget: a resumed run
     // that recorded only its last invocation would hand them a fraction of its training.
     let tmp = tempfile::tempdir().unwrap();
     let data = dataset(tmp.path());
     let dir = tmp.path().join("ckpt");
-    let wall = || read_manifest(&dir).unwrap().vqvae.unwrap().wall_seconds;
+    let times = || {
+        let r = read_manifest(&dir).unwrap().vqvae.unwrap();
+        (r.wall_seconds, r.cpu_seconds)
+    };
     ok(&strs(&vqvae_args(&data, &dir, 30, 10)));
-    let thirty = wall();
+    let thirty = times();
     // One more step in a second invocation: its own time is a small part of the 30 steps'.
     ok(&strs(&vqvae_args(&data, &dir, 31, 10)));
-    let resumed = wall();
+    let resumed = times();
     assert!(
-        thirty > 0.0 && resumed > thirty,
-        "wall_seconds: {thirty} after 30 steps, {resumed} after resuming to 31"
+        thirty.0 > 0.0 && resumed.0 > thirty.0,
+        "wall_seconds: {} after 30 steps, {} after resuming to 31",
+        thirty.0,
+        resumed.0
+    );
+    assert!(
+        thirty.1 > 0.0 && resumed.1 > thirty.1,
+        "cpu_seconds: {} after 30 steps, {} after resuming to 31",
+        thirty.1,
+        resumed.1
     );
 }
 

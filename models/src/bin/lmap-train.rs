@@ -621,11 +621,13 @@ fn main() -> Result<()> {
                         .map(|(k, v)| format!("{k} {v:.4}"))
                         .collect();
                     println!(
-                        "  {name:<11} {} steps on {} (seed {}, {:.0} tok/s): {}",
+                        "  {name:<11} {} steps on {} (seed {}, {:.0} tok/s, {:.0} s wall, {:.0} s CPU): {}",
                         r.steps,
                         r.dataset,
                         r.seed,
                         r.tokens_per_second,
+                        r.wall_seconds,
+                        r.cpu_seconds,
                         losses.join(", ")
                     );
                 }
