@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import shutil
 import sys
 from collections import defaultdict
@@ -23,13 +24,28 @@ from lmap_client.scores import mean_stderr as mean_se
 
 ROOT = Path(__file__).resolve().parents[1]
 ORDER = {"bc": 0, "iql": 1, "cql": 2}
+# A run directory: <algo>-s<seed>, with -<budget> for an equal-compute run (run_queue.sh: NNNs wall-clock
+# seconds, NNNcpu CPU seconds); runs of different budgets are different methods and never pooled.
+RUN_NAME = re.compile(r"^(?P<algo>[a-z]+)-s(?P<seed>\d+)(?:-(?P<budget>\d+(?:s|cpu)))?$")
+
+
+def method(name: str) -> tuple[str, str]:
+    """(method label, seed) of a run directory's name: "IQL" for a step budget, "IQL (1350 s)" or
+    "IQL (3000 CPU s)" for an equal-compute one."""
+    m = RUN_NAME.match(name)
+    if not m:
+        raise SystemExit(f"{name}: not a run name <algo>-s<seed>[-<budget>]")
+    label, budget = m["algo"].upper(), m["budget"]
+    if budget:
+        label += f" ({budget[:-3]} CPU s)" if budget.endswith("cpu") else f" ({budget[:-1]} s)"
+    return label, m["seed"]
 
 
 def table(ds: str) -> str:
     ev = ROOT / "runs/baselines/eval" / ds
     pol = ROOT / "baselines/policies" / ds
     runs = sorted((d for d in ev.iterdir() if (d / "results.json").exists()),
-                  key=lambda d: (ORDER.get(d.name.split("-s")[0], 9), d.name))
+                  key=lambda d: (ORDER.get(d.name.split("-s")[0], 9), method(d.name)[0], d.name))
     lines = [f"### {ds}", "",
              "| method | seed | normalized score | return | length | latency p50 / p99 (ms) | steps | batch "
              "| train wall (s) | steps/s |",
@@ -37,7 +53,7 @@ def table(ds: str) -> str:
     pooled: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     steps_of: dict[str, set] = defaultdict(set)
     for d in runs:
-        algo, seed = d.name.split("-s")
+        algo, seed = method(d.name)
         res = json.loads((d / "results.json").read_text())
         shutil.copy(d / "results.json", pol / f"{d.name}.eval.json")
         s = res["summary"]
@@ -54,20 +70,20 @@ def table(ds: str) -> str:
         rt, ln, lat = s["return"], s["length"], s["latency_ms"]
         ns = s.get("normalized_score")
         score = f"{ns['mean']:.2f} ± {ns['stderr']:.2f}" if ns else "—"
-        lines.append(f"| {algo.upper()} | {seed} | {score} | {rt['mean']:.1f} ± {rt['stderr']:.1f} "
+        lines.append(f"| {algo} | {seed} | {score} | {rt['mean']:.1f} ± {rt['stderr']:.1f} "
                      f"| {ln['mean']:.1f} ± {ln['stderr']:.1f} | {lat['p50']:.3f} / {lat['p99']:.3f} | {tr['steps']} "
                      f"| {tr['batch_size']} | {tr['train_wall_s']:.0f} | {tr['steps_per_s']:.1f} |")
     lines += ["", "| method | seeds x episodes | normalized score (pooled) | return (pooled) | CVaR0.1 return (pooled) "
               "| length (pooled) | steps |",
               "|---|---|---|---|---|---|---|"]
-    for algo in sorted(pooled, key=lambda a: ORDER.get(a, 9)):
+    for algo in sorted(pooled, key=lambda a: (ORDER.get(a.split()[0].lower(), 9), a)):
         p = pooled[algo]
-        n_seeds = sum(1 for d in runs if d.name.startswith(algo + "-s"))
+        n_seeds = sum(1 for d in runs if method(d.name)[0] == algo)
         n = len(p["return"])
         score = "{:.2f} ± {:.2f}".format(*mean_se(p["score"])) if p["score"] else "—"
         mr, sr = mean_se(p["return"])
         ml, sl = mean_se(p["length"])
-        lines.append(f"| {algo.upper()} | {n_seeds} x {n // max(n_seeds, 1)} = {n} "
+        lines.append(f"| {algo} | {n_seeds} x {n // max(n_seeds, 1)} = {n} "
                      f"| {score} | {mr:.1f} ± {sr:.1f} | {cvar(p['return']):.1f} | {ml:.1f} ± {sl:.1f} "
                      f"| {','.join(map(str, sorted(steps_of[algo])))} |")
     return "\n".join(lines) + "\n"
