@@ -29,31 +29,33 @@ ORDER = {"bc": 0, "iql": 1, "cql": 2}
 RUN_NAME = re.compile(r"^(?P<algo>[a-z]+)-s(?P<seed>\d+)(?:-(?P<budget>\d+(?:s|cpu)))?$")
 
 
-def method(name: str) -> tuple[str, str]:
-    """(method label, seed) of a run directory's name: "IQL" for a step budget, "IQL (1350 s)" or
-    "IQL (3000 CPU s)" for an equal-compute one."""
+def method(name: str) -> tuple[int, str, str]:
+    """(algorithm order, method label, seed) of a run directory's name: "IQL" for a step budget,
+    "IQL (1350 s)" or "IQL (3000 CPU s)" for an equal-compute one."""
     m = RUN_NAME.match(name)
     if not m:
         raise SystemExit(f"{name}: not a run name <algo>-s<seed>[-<budget>]")
     label, budget = m["algo"].upper(), m["budget"]
     if budget:
         label += f" ({budget[:-3]} CPU s)" if budget.endswith("cpu") else f" ({budget[:-1]} s)"
-    return label, m["seed"]
+    return ORDER.get(m["algo"], 9), label, m["seed"]
 
 
 def table(ds: str) -> str:
     ev = ROOT / "runs/baselines/eval" / ds
     pol = ROOT / "baselines/policies" / ds
     runs = sorted((d for d in ev.iterdir() if (d / "results.json").exists()),
-                  key=lambda d: (ORDER.get(d.name.split("-s")[0], 9), method(d.name)[0], d.name))
+                  key=lambda d: (*method(d.name)[:2], d.name))
     lines = [f"### {ds}", "",
              "| method | seed | normalized score | return | length | latency p50 / p99 (ms) | steps | batch "
              "| train wall (s) | steps/s |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     pooled: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    order: dict[str, int] = {}
     steps_of: dict[str, set] = defaultdict(set)
     for d in runs:
-        algo, seed = method(d.name)
+        rank, algo, seed = method(d.name)
+        order[algo] = rank
         res = json.loads((d / "results.json").read_text())
         shutil.copy(d / "results.json", pol / f"{d.name}.eval.json")
         s = res["summary"]
@@ -76,9 +78,9 @@ def table(ds: str) -> str:
     lines += ["", "| method | seeds x episodes | normalized score (pooled) | return (pooled) | CVaR0.1 return (pooled) "
               "| length (pooled) | steps |",
               "|---|---|---|---|---|---|---|"]
-    for algo in sorted(pooled, key=lambda a: (ORDER.get(a.split()[0].lower(), 9), a)):
+    for algo in sorted(pooled, key=lambda a: (order[a], a)):
         p = pooled[algo]
-        n_seeds = sum(1 for d in runs if method(d.name)[0] == algo)
+        n_seeds = sum(1 for d in runs if method(d.name)[1] == algo)
         n = len(p["return"])
         score = "{:.2f} ± {:.2f}".format(*mean_se(p["score"])) if p["score"] else "—"
         mr, sr = mean_se(p["return"])
