@@ -101,6 +101,7 @@ fn main() {
             vqvae: vq_train,
             prior_vs,
             prior,
+            heads: Vec::new(),
         };
         // Every row computed (no prefix sharing, no merging): the model's own cost per row.
         let inf = InferenceModel::with_options(

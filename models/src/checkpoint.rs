@@ -143,6 +143,9 @@ pub struct Manifest {
     /// still win. `lmap-train planner-defaults` writes it.
     #[serde(default, skip_serializing_if = "serde_json::Map::is_empty")]
     pub planner: serde_json::Map<String, serde_json::Value>,
+    /// The decoder ensemble trained on this VQ-VAE (`lmap-train ensemble`), absent without one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ensemble: Option<crate::ensemble::EnsembleRecord>,
 }
 
 impl Manifest {
@@ -170,6 +173,7 @@ impl Manifest {
             files: BTreeMap::new(),
             import: None,
             planner: serde_json::Map::new(),
+            ensemble: None,
         }
     }
 
@@ -207,7 +211,7 @@ impl Manifest {
             ));
         }
         for (name, f) in &self.files {
-            if name != VQVAE_FILE && name != PRIOR_FILE {
+            if ![VQVAE_FILE, PRIOR_FILE, crate::ensemble::ENSEMBLE_FILE].contains(&name.as_str()) {
                 return bad(format!("files.{name}: not a weight file of a checkpoint"));
             }
             if !f.sha256.starts_with("sha256:") {
@@ -246,6 +250,21 @@ impl Manifest {
             .map_err(|e| ModelError::Checkpoint(format!("planner.{}: {}", e.key, e.reason)))?;
         c.validate(&spec)
             .map_err(|e| ModelError::Checkpoint(format!("planner: {e}")))?;
+        if c.support_measure == lmap_planner::SupportMeasure::Ensemble && self.ensemble.is_none() {
+            return Err(ModelError::Checkpoint(
+                "planner.support_measure: ensemble, but the manifest records no decoder ensemble \
+                 (train one with lmap-train ensemble first)"
+                    .into(),
+            ));
+        }
+        if let Some(e) = &self.ensemble {
+            if e.extra_heads == 0 {
+                return Err(ModelError::Checkpoint(
+                    "ensemble.extra_heads: 0; a decoder ensemble has at least one extra head"
+                        .into(),
+                ));
+            }
+        }
         Ok(c)
     }
 
@@ -265,6 +284,8 @@ pub struct Checkpoint {
     pub vqvae: VqVae,
     pub prior_vs: nn::VarStore,
     pub prior: Prior,
+    /// The decoder ensemble's extra heads (empty without one).
+    pub heads: Vec<crate::ensemble::Head>,
 }
 
 impl std::fmt::Debug for Checkpoint {
@@ -601,6 +622,7 @@ impl Checkpoint {
         copy_named(&mut vqvae_vs, &vqvae_tensors, "", VQVAE_FILE, true)?;
         let (mut prior_vs, prior) = new_prior(&manifest, device);
         copy_named(&mut prior_vs, &prior_tensors, "", PRIOR_FILE, true)?;
+        let heads = crate::ensemble::load_heads(dir, &manifest, &vqvae_tensors, device)?;
         Ok(Self {
             dir: dir.to_path_buf(),
             manifest,
@@ -608,6 +630,7 @@ impl Checkpoint {
             vqvae,
             prior_vs,
             prior,
+            heads,
         })
     }
 
@@ -624,6 +647,7 @@ impl Checkpoint {
             vqvae,
             prior_vs,
             prior,
+            heads: Vec::new(),
         })
     }
 
@@ -635,13 +659,26 @@ impl Checkpoint {
         save_tensors(&self.prior_vs, &dir.join(PRIOR_FILE))?;
         manifest.record_file(dir, VQVAE_FILE)?;
         manifest.record_file(dir, PRIOR_FILE)?;
+        if !self.heads.is_empty() {
+            crate::ensemble::save_heads(&self.heads, &dir.join(crate::ensemble::ENSEMBLE_FILE))?;
+            manifest.record_file(dir, crate::ensemble::ENSEMBLE_FILE)?;
+        }
         write_manifest(dir, &manifest)
     }
 
-    /// SHA-256 over the manifest and both weight files: the identity a server reports.
+    /// SHA-256 over the manifest and the weight files (the ensemble's too, when it has one): the
+    /// identity a server reports.
     pub fn digest(&self) -> Result<String, ModelError> {
         let mut h = Sha256::new();
-        for f in [MANIFEST_FILE, VQVAE_FILE, PRIOR_FILE] {
+        let ensemble = self
+            .manifest
+            .ensemble
+            .is_some()
+            .then_some(crate::ensemble::ENSEMBLE_FILE);
+        for f in [MANIFEST_FILE, VQVAE_FILE, PRIOR_FILE]
+            .into_iter()
+            .chain(ensemble)
+        {
             let p = self.dir.join(f);
             h.update(
                 std::fs::read(&p).map_err(|e| ModelError::Io(format!("{}: {e}", p.display())))?,

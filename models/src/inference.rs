@@ -102,6 +102,8 @@ pub struct PackedModel {
     pub options: InferenceOptions,
     prior: FusedPrior,
     decoder: FusedDecoder,
+    /// The decoder ensemble's extra heads (`crate::ensemble`), empty without one.
+    heads: Vec<FusedDecoder>,
 }
 
 impl PackedModel {
@@ -116,6 +118,11 @@ impl PackedModel {
             options,
             prior: FusedPrior::new(&checkpoint.prior, kind),
             decoder: FusedDecoder::new(&checkpoint.vqvae, kind),
+            heads: checkpoint
+                .heads
+                .iter()
+                .map(|h| FusedDecoder::new(&h.vqvae, kind))
+                .collect(),
         }
     }
 }
@@ -249,6 +256,10 @@ impl Inference {
     }
     pub fn obs_dim(&self) -> usize {
         self.packed.manifest.shape.obs_dim
+    }
+    /// Decoders that predict each (s, z): the VQ-VAE's own and the ensemble's extra heads.
+    pub fn decoder_heads(&self) -> usize {
+        1 + self.packed.heads.len()
     }
     pub fn codebook_size(&self) -> usize {
         self.packed.manifest.model.codebook_size
@@ -481,6 +492,32 @@ impl Inference {
             macro0: norm.denormalize_actions(&column(&token0, 1 + o, m)),
             ..Default::default()
         };
+        if !self.packed.heads.is_empty() {
+            // Token 0 of every head, once per distinct (s, z): the spread of R̂0 over the heads.
+            let (rows, inverse, real) = self.rows(states, &[codes]);
+            let per_head: Vec<Vec<f32>> = self
+                .packed
+                .heads
+                .iter()
+                .map(|h| {
+                    let t0 = self.chunked(&rows, |c| {
+                        h.first(&pick(states, o, c), &pick(codes, 1, c)).0
+                    });
+                    column(&Self::expand(&t0, od, &inverse, n), 0, 1)
+                })
+                .collect();
+            self.count(0, 0, real * per_head.len());
+            decoded.r0_spread = (0..n)
+                .map(|i| {
+                    let values =
+                        || std::iter::once(decoded.r0[i]).chain(per_head.iter().map(|v| v[i]));
+                    let k = (per_head.len() + 1) as f64;
+                    let mean = values().map(f64::from).sum::<f64>() / k;
+                    let var = values().map(|x| (f64::from(x) - mean).powi(2)).sum::<f64>() / k;
+                    var.sqrt() as f32
+                })
+                .collect();
+        }
         if let Some(token1) = token1 {
             decoded.r1 = column(&token1, 0, 1);
             decoded.s1 = column(&token1, 1, o);

@@ -8,6 +8,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod dataset;
 pub mod engine;
+pub mod ensemble;
 pub mod fuzzing;
 pub mod inference;
 pub mod measure;

@@ -248,7 +248,7 @@ fn progress_bar(cfg: &TrainConfig, start: u64, what: &str) -> ProgressBar {
 }
 
 /// CPU seconds this process has used so far, every thread (user + system).
-fn process_cpu_seconds() -> f64 {
+pub(crate) fn process_cpu_seconds() -> f64 {
     let mut t = libc::timespec {
         tv_sec: 0,
         tv_nsec: 0,
@@ -322,7 +322,11 @@ pub fn code_usage(codes: &Tensor, k: i64) -> (f64, i64) {
     )
 }
 
-fn batch_tensors(data: &TokenDataset, idx: &[usize], device: Device) -> (Tensor, Tensor) {
+pub(crate) fn batch_tensors(
+    data: &TokenDataset,
+    idx: &[usize],
+    device: Device,
+) -> (Tensor, Tensor) {
     let s = data.shape;
     let (tokens, terminal) = data.batch(idx);
     let b = idx.len() as i64;

@@ -180,6 +180,16 @@ pub struct VqLosses {
     pub restarted_codes: i64,
 }
 
+/// The decoder's loss terms ([`VqVae::decoder_losses`]); `total` is their weighted sum.
+pub struct DecoderLosses {
+    pub total: Tensor,
+    pub reconstruction: Tensor,
+    pub terminal: Tensor,
+    pub returns: Tensor,
+    pub next_state: Tensor,
+    pub first_action: Tensor,
+}
+
 impl VqVae {
     pub fn new(path: &nn::Path, shape: TokenShape, config: &ModelConfig) -> Self {
         let (e, t) = (config.width, shape.tokens_per_window);
@@ -270,36 +280,21 @@ impl VqVae {
         self.decode(state, &self.codebook.lookup(codes), false)
     }
 
-    /// One training forward pass: all loss terms, and (when `train`) one EMA codebook update.
-    /// tokens [B, T, token_dim] (normalized), terminal [B, T] (1 on padding tokens).
-    pub fn losses(
-        &mut self,
+    /// The decoder's loss terms for windows `tokens` [B, T, token_dim] (normalized) with terminal
+    /// flags [B, T], decoded from their start states [B, O] and code vectors `zq` [B, T, code_dim]:
+    /// what the VQ-VAE's decoder and an ensemble head ([`crate::ensemble`]) are trained on.
+    pub fn decoder_losses(
+        &self,
+        start: &Tensor,
+        zq: &Tensor,
         tokens: &Tensor,
         terminal: &Tensor,
         cfg: &VqLossConfig,
         train: bool,
-    ) -> VqLosses {
+    ) -> DecoderLosses {
         let s = self.shape;
         let (o, a, d) = (s.obs_dim as i64, s.act_dim as i64, s.token_dim() as i64);
-        let ze_full = self.encode(&Self::input(tokens, terminal), train);
-        let ze_mask = self.encode(&Self::input(&Self::mask_returns(tokens), terminal), train);
-        let codes = self.codebook.nearest(&ze_mask.detach());
-        let zq = self.codebook.lookup(&codes);
-        let zq_st = &ze_mask + (&zq - &ze_mask).detach();
-        let restarted = if train {
-            let c = self.config.code_dim as i64;
-            self.codebook.ema_update(
-                &ze_full.detach().reshape([-1, c]),
-                &codes.reshape([-1]),
-                cfg,
-            )
-        } else {
-            0
-        };
-        let zq_bar = self.codebook.lookup(&codes).detach();
-
-        let start = tokens.narrow(1, 0, 1).narrow(2, 1, o).squeeze_dim(1);
-        let out = self.decode(&start, &zq_st, train);
+        let out = self.decode(start, zq, train);
         let pred = out.narrow(-1, 0, d);
         let p_term = out.narrow(-1, d, 1).squeeze_dim(-1);
 
@@ -331,25 +326,63 @@ impl VqVae {
             &tokens.select(1, 0).narrow(-1, 1 + o, a),
             tch::Reduction::Mean,
         );
-        let alignment = match cfg.alignment {
-            Alignment::L2 => ze_mask.mse_loss(&ze_full, tch::Reduction::Mean),
-            Alignment::L1 => ze_mask.l1_loss(&ze_full, tch::Reduction::Mean),
-        };
-        let commitment = ze_mask.mse_loss(&zq_bar, tch::Reduction::Mean);
         let total = &reconstruction
             + &terminal_loss
             + &returns * cfg.return_weight
             + &next_state * cfg.state_weight
-            + &first_action * cfg.first_action_weight
-            + &alignment
-            + &commitment * cfg.commitment;
-        VqLosses {
+            + &first_action * cfg.first_action_weight;
+        DecoderLosses {
             total,
             reconstruction,
             terminal: terminal_loss,
             returns,
             next_state,
             first_action,
+        }
+    }
+
+    /// One training forward pass: all loss terms, and (when `train`) one EMA codebook update.
+    /// tokens [B, T, token_dim] (normalized), terminal [B, T] (1 on padding tokens).
+    pub fn losses(
+        &mut self,
+        tokens: &Tensor,
+        terminal: &Tensor,
+        cfg: &VqLossConfig,
+        train: bool,
+    ) -> VqLosses {
+        let o = self.shape.obs_dim as i64;
+        let ze_full = self.encode(&Self::input(tokens, terminal), train);
+        let ze_mask = self.encode(&Self::input(&Self::mask_returns(tokens), terminal), train);
+        let codes = self.codebook.nearest(&ze_mask.detach());
+        let zq = self.codebook.lookup(&codes);
+        let zq_st = &ze_mask + (&zq - &ze_mask).detach();
+        let restarted = if train {
+            let c = self.config.code_dim as i64;
+            self.codebook.ema_update(
+                &ze_full.detach().reshape([-1, c]),
+                &codes.reshape([-1]),
+                cfg,
+            )
+        } else {
+            0
+        };
+        let zq_bar = self.codebook.lookup(&codes).detach();
+
+        let start = tokens.narrow(1, 0, 1).narrow(2, 1, o).squeeze_dim(1);
+        let dec = self.decoder_losses(&start, &zq_st, tokens, terminal, cfg, train);
+        let alignment = match cfg.alignment {
+            Alignment::L2 => ze_mask.mse_loss(&ze_full, tch::Reduction::Mean),
+            Alignment::L1 => ze_mask.l1_loss(&ze_full, tch::Reduction::Mean),
+        };
+        let commitment = ze_mask.mse_loss(&zq_bar, tch::Reduction::Mean);
+        let total = &dec.total + &alignment + &commitment * cfg.commitment;
+        VqLosses {
+            total,
+            reconstruction: dec.reconstruction,
+            terminal: dec.terminal,
+            returns: dec.returns,
+            next_state: dec.next_state,
+            first_action: dec.first_action,
             alignment,
             commitment,
             codes,

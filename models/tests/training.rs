@@ -633,3 +633,133 @@ fn the_split_holds_out_whole_trajectories_and_batches_never_draw_from_them() {
     assert_eq!(none.train, (0..data.len()).collect::<Vec<_>>());
     assert!(data.split(1.0, 9).is_err());
 }
+
+fn ensemble_args(data: &Path, ckpt: &Path, heads: usize, steps: u64) -> Vec<String> {
+    let mut a: Vec<String> = [
+        "ensemble",
+        "--batch-size",
+        "32",
+        "--lr",
+        "1e-3",
+        "--seed",
+        "3",
+        "--quiet",
+    ]
+    .map(String::from)
+    .to_vec();
+    a.extend(["--data".into(), data.display().to_string()]);
+    a.extend(["--ckpt".into(), ckpt.display().to_string()]);
+    a.extend(["--heads".into(), heads.to_string()]);
+    a.extend(["--steps".into(), steps.to_string()]);
+    a
+}
+
+/// The tensors of a VarStore whose names start with `prefix`, by name.
+fn tensors_under(vs: &tch::nn::VarStore, prefix: &str) -> BTreeMap<String, tch::Tensor> {
+    vs.variables()
+        .into_iter()
+        .filter(|(n, _)| n.starts_with(prefix))
+        .collect()
+}
+
+#[test]
+fn a_decoder_ensemble_shares_the_codebook_resumes_head_by_head_and_serves_its_spread() {
+    use lmap_models::ensemble::ENSEMBLE_FILE;
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path());
+    let dir = tmp.path().join("ckpt");
+    complete(
+        &vqvae_args(&data, &dir, 30, 10),
+        &prior_args(&data, &dir, 30, 10),
+        &dir,
+    );
+    let ck = dir.display().to_string();
+    // Without an ensemble the manifest cannot ask for the measure.
+    let e = err(&[
+        "planner-defaults",
+        "--ckpt",
+        &ck,
+        "support_measure=ensemble",
+    ]);
+    assert!(e.contains("planner.support_measure"), "{e}");
+
+    ok(&strs(&ensemble_args(&data, &dir, 2, 20)));
+    assert_eq!(
+        read_manifest(&dir).unwrap().ensemble.unwrap().extra_heads,
+        1
+    );
+    let first = Checkpoint::load(&dir, Device::Cpu).unwrap();
+    let head1: Vec<(String, tch::Tensor)> = tensors_under(&first.heads[0].vs, "decoder.")
+        .into_iter()
+        .collect();
+    // Resumed to three decoders: head 1 is kept as it was, head 2 is new.
+    ok(&strs(&ensemble_args(&data, &dir, 3, 20)));
+    let ckpt = Checkpoint::load(&dir, Device::Cpu).unwrap();
+    assert_eq!(ckpt.heads.len(), 2);
+    let again = tensors_under(&ckpt.heads[0].vs, "decoder.");
+    for (name, t) in &head1 {
+        assert!(t.equal(&again[name]), "head 1's {name} changed on resuming");
+    }
+    // Every head encodes with the VQ-VAE's own encoder and codebook; each decoder is its own.
+    let main_other = tensors_under(&ckpt.vqvae_vs, "");
+    for h in &ckpt.heads {
+        for (name, t) in tensors_under(&h.vs, "") {
+            let same = t.equal(&main_other[&name]);
+            assert_eq!(same, !name.starts_with("decoder."), "{name}");
+        }
+    }
+    // Other settings than the heads were trained with are refused, naming them.
+    let mut other = ensemble_args(&data, &dir, 4, 20);
+    let at = other.iter().position(|a| a == "--steps").unwrap();
+    other[at + 1] = "25".into();
+    let e = err(&strs(&other));
+    assert!(e.contains("steps 20"), "{e}");
+
+    // The engine's spread is the standard deviation of R̂0 over the three decoders, as the
+    // reference networks compute it.
+    let obs = ckpt.manifest.shape.obs_dim;
+    let states: Vec<f32> = (0..6 * obs).map(|i| (i as f32 * 0.37).sin()).collect();
+    let codes: Vec<u32> = vec![0, 1, 2, 3, 4, 5];
+    let s = tch::Tensor::from_slice(&states).view([6, obs as i64]);
+    let c =
+        tch::Tensor::from_slice(&codes.iter().map(|&x| x as i64).collect::<Vec<_>>()).view([6, 1]);
+    let r0 = |v: &lmap_models::vqvae::VqVae| -> Vec<f64> {
+        let out = tch::no_grad(|| v.decode_codes(&s, &c));
+        Vec::<f64>::try_from(out.select(1, 0).select(1, 0).to_kind(tch::Kind::Double)).unwrap()
+    };
+    let per: Vec<Vec<f64>> = std::iter::once(r0(&ckpt.vqvae))
+        .chain(ckpt.heads.iter().map(|h| r0(&h.vqvae)))
+        .collect();
+    let model = lmap_models::InferenceModel::new(ckpt);
+    assert_eq!(model.decoder_heads(), 3);
+    let d = model.decode(&states, &codes, None).unwrap();
+    assert_eq!(d.r0_spread.len(), 6);
+    for i in 0..6 {
+        let mean = per.iter().map(|v| v[i]).sum::<f64>() / 3.0;
+        let sd = (per.iter().map(|v| (v[i] - mean).powi(2)).sum::<f64>() / 3.0).sqrt();
+        assert!(sd > 1e-4, "the heads agree exactly at row {i}: {sd}");
+        assert!(
+            (d.r0_spread[i] as f64 - sd).abs() < 1e-4 + 1e-3 * sd,
+            "row {i}: {} vs {sd}",
+            d.r0_spread[i]
+        );
+    }
+    // Now the manifest may ask for it.
+    ok(&[
+        "planner-defaults",
+        "--ckpt",
+        &ck,
+        "support_measure=ensemble",
+        "support_penalty=1",
+    ]);
+    Checkpoint::load(&dir, Device::Cpu).unwrap();
+
+    // A changed byte of the ensemble file is caught by its digest, naming the file.
+    let path = dir.join(ENSEMBLE_FILE);
+    let mut bytes = std::fs::read(&path).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&path, bytes).unwrap();
+    let e = Checkpoint::load(&dir, Device::Cpu).unwrap_err().to_string();
+    assert!(e.contains(ENSEMBLE_FILE), "{e}");
+}

@@ -165,6 +165,7 @@ impl Backend {
             digest,
             precision: resolved.precision.name().into(),
             precision_reason: resolved.reason,
+            decoder_heads: model.decoder_heads(),
         };
         // The checkpoint's tensors are dropped: every planner thread reads the one packed copy.
         let packed = model.into_inference().packed().clone();

@@ -33,6 +33,7 @@ fn world_backend(name: &str, spec: ModelSpec, defaults: serde_json::Value) -> Ba
             digest: format!("sha256:{name}"),
             precision: "f32".into(),
             precision_reason: "fake: configured".into(),
+            decoder_heads: 1,
         },
         normalizer: None,
         factory: Arc::new(move |_| {

@@ -264,6 +264,15 @@ async fn invalid_requests_name_their_field_and_disturb_nothing() {
             }),
             "overrides.compat",
         ),
+        // A valid measure that this model (no decoder ensemble) cannot give.
+        (
+            ov(proto::PlannerSettings {
+                support_penalty: Some(1.0),
+                support_measure: Some("ensemble".into()),
+                ..Default::default()
+            }),
+            "overrides.support_measure",
+        ),
         (
             proto::StartEpisodeRequest {
                 default_budget_ms: Some(0),

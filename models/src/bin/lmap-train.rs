@@ -34,6 +34,10 @@ enum Command {
     Vqvae(VqvaeArgs),
     /// Train the prior of a checkpoint whose VQ-VAE is trained, on the same dataset.
     Prior(PriorArgs),
+    /// Train a decoder ensemble on a trained checkpoint: extra decoders on its frozen encoder and
+    /// codebook, each on a bootstrap resample of the training windows (for the planner's
+    /// `support_measure = ensemble`). Resumes after the last finished head.
+    Ensemble(EnsembleArgs),
     /// Print a checkpoint's manifest summary (validates it, its tensors and their digests).
     Inspect { dir: PathBuf },
     /// Draw a checkpoint's training and validation curves (from its metrics.jsonl) as a PNG.
@@ -355,6 +359,23 @@ struct PriorArgs {
     train: Loop,
 }
 
+#[derive(Args)]
+struct EnsembleArgs {
+    /// The checkpoint directory (VQ-VAE and prior trained).
+    #[arg(long)]
+    ckpt: PathBuf,
+    /// The dataset the VQ-VAE was trained on.
+    #[arg(long)]
+    data: PathBuf,
+    /// Decoders in all, the VQ-VAE's own included (so 4 trains 3 extra heads).
+    #[arg(long, default_value_t = 4)]
+    heads: usize,
+    /// --steps is per head; the split is the VQ-VAE's (--val-fraction and --eval-every are not
+    /// used: each head is evaluated once on the VQ-VAE's validation windows).
+    #[command(flatten)]
+    train: Loop,
+}
+
 fn metadata_env_id(path: &Path) -> Option<String> {
     let file = hdf5::File::open(path).ok()?;
     let ds = file.dataset("metadata/env_id").ok()?;
@@ -553,6 +574,35 @@ fn main() -> Result<()> {
             )?;
             println!("{}", serde_json::to_string_pretty(&m.prior)?);
         }
+        Command::Ensemble(a) => {
+            let manifest = read_manifest(&a.ckpt)?;
+            check_dataset_in_child(&a.data, None, Some(manifest.env.max_path_length))?;
+            let (tokens, digest) = load_tokens(&a.data, &manifest.env)?;
+            if manifest
+                .vqvae
+                .as_ref()
+                .is_some_and(|v| v.dataset_digest != digest)
+            {
+                bail!(
+                    "--data: {} is not the file the VQ-VAE was trained on",
+                    a.data.display()
+                );
+            }
+            let name = a
+                .data
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let m = lmap_models::ensemble::train_ensemble(
+                &tokens,
+                &name,
+                &digest,
+                &a.train.config(0.0)?,
+                a.heads,
+                &a.ckpt,
+            )?;
+            println!("{}", serde_json::to_string_pretty(&m.ensemble)?);
+        }
         Command::PlannerDefaults { ckpt, sets, clear } => {
             let mut m = lmap_models::checkpoint::read_manifest(&ckpt)
                 .with_context(|| format!("--ckpt {}", ckpt.display()))?;
@@ -631,6 +681,25 @@ fn main() -> Result<()> {
                         losses.join(", ")
                     );
                 }
+            }
+            if let Some(e) = &m.ensemble {
+                let t = &e.training;
+                let val: Vec<String> = e
+                    .validation
+                    .iter()
+                    .map(|v| format!("{:.4}", v.get("total").copied().unwrap_or(f64::NAN)))
+                    .collect();
+                println!(
+                    "  ensemble    {} extra decoders, {} steps each (seed {}, {:.0} s wall, {:.0} s CPU); \
+                     val total {} (head 0: {:.4})",
+                    e.extra_heads,
+                    t.steps,
+                    t.seed,
+                    t.wall_seconds,
+                    t.cpu_seconds,
+                    val.join(", "),
+                    e.validation_head0.get("total").copied().unwrap_or(f64::NAN)
+                );
             }
             for (name, v) in [
                 ("vqvae val", &m.vqvae_validation),

@@ -61,6 +61,10 @@ pub enum SupportMeasure {
     Reconstruction,
     /// −ln p(z|s): codes the behaviour data rarely took at that state.
     Prior,
+    /// The spread of R̂0(s, z) over the model's decoder ensemble (`lmap-train ensemble`), in
+    /// normalized return units: large where the data did not pin the return down, so the penalty
+    /// is a lower confidence bound on the value. Needs a model with an ensemble.
+    Ensemble,
 }
 
 /// All planner options. Defaults are the paper's locomotion settings.

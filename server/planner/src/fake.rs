@@ -33,6 +33,11 @@ pub trait FakeWorld {
     fn outcome_probs(&self, s: &[f32], z: u32) -> Vec<f32>;
     /// Decoder row; `zp` is None for a one-token decode.
     fn decode(&self, s: &[f32], z: u32, zp: Option<u32>) -> FakeDecode;
+    /// The spread of R̂0(s, z) over a decoder ensemble; None (the default) for a world without
+    /// one (then no row has a spread).
+    fn r0_spread(&self, _s: &[f32], _z: u32) -> Option<f32> {
+        None
+    }
 }
 
 /// An [`Evaluator`] over a [`FakeWorld`] that logs every call.
@@ -85,6 +90,7 @@ impl<W: FakeWorld> Evaluator for WorldEvaluator<W> {
                     let zp = outcomes.as_ref().map(|v| v[i]);
                     let d = self.world.decode(row(i), codes[i], zp);
                     b.r0.push(d.r0);
+                    b.r0_spread.extend(self.world.r0_spread(row(i), codes[i]));
                     b.s0.extend_from_slice(&d.s0);
                     b.macro0.extend_from_slice(&d.macro0);
                     if zp.is_some() {

@@ -251,6 +251,9 @@ pub struct DecodedBatch {
     pub s1: Vec<f32>,
     /// [n] predicted terminal probability of token 1 (empty when outcomes is None).
     pub p_term: Vec<f32>,
+    /// [n] spread (standard deviation) of R̂0(s, z) over the model's decoder ensemble: how much
+    /// the heads disagree on the return of (s, z). Empty for a model without an ensemble.
+    pub r0_spread: Vec<f32>,
 }
 
 impl DecodedBatch {
@@ -297,6 +300,17 @@ impl DecodedBatch {
         finite("r1", &self.r1)?;
         finite("s1", &self.s1)?;
         finite("p_term", &self.p_term)?;
+        if !self.r0_spread.is_empty() && self.r0_spread.len() != n {
+            return Err(PlannerError::Response(format!(
+                "decoded.r0_spread has {} values, expected {n} for {n} rows (or none)",
+                self.r0_spread.len()
+            )));
+        }
+        if !self.r0_spread.iter().all(|x| x.is_finite() && *x >= 0.0) {
+            return Err(PlannerError::Response(
+                "decoded.r0_spread contains a negative or non-finite value".into(),
+            ));
+        }
         Ok(())
     }
 
@@ -317,6 +331,7 @@ impl DecodedBatch {
             r1: sl(&self.r1, 1),
             s1: sl(&self.s1, o),
             p_term: sl(&self.p_term, 1),
+            r0_spread: sl(&self.r0_spread, 1),
         }
     }
 
@@ -327,6 +342,7 @@ impl DecodedBatch {
         self.r1.extend_from_slice(&other.r1);
         self.s1.extend_from_slice(&other.s1);
         self.p_term.extend_from_slice(&other.p_term);
+        self.r0_spread.extend_from_slice(&other.r0_spread);
     }
 }
 

@@ -51,11 +51,41 @@ impl FakeWorld for UntrainedRegion {
     }
 }
 
+/// The same world with a decoder ensemble: its heads agree where the data is (state 0, either
+/// code: the data took both there) and disagree by 1.0 on every return of the untrained region.
+struct UntrainedRegionWithEnsemble;
+
+impl FakeWorld for UntrainedRegionWithEnsemble {
+    fn spec(&self) -> ModelSpec {
+        SPEC
+    }
+    fn code_probs(&self, s: &[f32]) -> Vec<f32> {
+        UntrainedRegion.code_probs(s)
+    }
+    fn outcome_probs(&self, s: &[f32], z: u32) -> Vec<f32> {
+        UntrainedRegion.outcome_probs(s, z)
+    }
+    fn decode(&self, s: &[f32], z: u32, zp: Option<u32>) -> FakeDecode {
+        UntrainedRegion.decode(s, z, zp)
+    }
+    fn r0_spread(&self, s: &[f32], _z: u32) -> Option<f32> {
+        Some(if s[0] > 1.0 { 1.0 } else { 0.01 })
+    }
+}
+
 fn first_action(support_penalty: f32) -> (f32, f32) {
     first_action_by(support_penalty, SupportMeasure::Reconstruction)
 }
 
 fn first_action_by(support_penalty: f32, support_measure: SupportMeasure) -> (f32, f32) {
+    first_action_in(UntrainedRegion, support_penalty, support_measure).unwrap()
+}
+
+fn first_action_in(
+    world: impl FakeWorld,
+    support_penalty: f32,
+    support_measure: SupportMeasure,
+) -> Result<(f32, f32), lmap_planner::PlannerError> {
     let config = PlannerConfig {
         root_candidates: 2,
         root_keep_ratio: 1.0,
@@ -68,10 +98,10 @@ fn first_action_by(support_penalty: f32, support_measure: SupportMeasure) -> (f3
         support_measure,
         ..PlannerConfig::default()
     };
-    let mut ev = WorldEvaluator::new(UntrainedRegion);
+    let mut ev = WorldEvaluator::new(world);
     let mut s = EpisodeSearch::with_clock(SPEC, config, 0, Box::new(ManualClock::new())).unwrap();
-    let d = decide(&mut ev, &mut s, &[0.0], None, None, 0).unwrap();
-    (d.action[0], d.expected_return)
+    let d = decide(&mut ev, &mut s, &[0.0], None, None, 0)?;
+    Ok((d.action[0], d.expected_return))
 }
 
 #[test]
@@ -96,6 +126,24 @@ fn the_prior_measure_keeps_the_search_on_codes_the_data_took() {
     let (action, q) = first_action_by(0.3, SupportMeasure::Prior);
     assert_eq!(action, 0.0, "code 0 is what the data did");
     assert!(q < 0.5, "{q}");
+}
+
+#[test]
+fn the_ensemble_measure_keeps_the_search_where_the_decoders_agree() {
+    let world = || UntrainedRegionWithEnsemble;
+    let plain = first_action_in(world(), 0.0, SupportMeasure::Ensemble).unwrap();
+    assert_eq!(plain.0, 1.0, "without the penalty the promise is followed");
+    // The region promises 1.0 per macro with 1.0 of disagreement: at β = 1 it is worth 0 there,
+    // less than the 0.2 per macro of staying in the data.
+    let (action, q) = first_action_in(world(), 1.0, SupportMeasure::Ensemble).unwrap();
+    assert_eq!(action, 0.0, "code 0 stays where the decoders agree");
+    assert!(q < 0.5, "{q}");
+}
+
+#[test]
+fn the_ensemble_measure_on_a_model_without_an_ensemble_is_an_error_that_says_so() {
+    let e = first_action_in(UntrainedRegion, 1.0, SupportMeasure::Ensemble).unwrap_err();
+    assert!(e.to_string().contains("no decoder ensemble"), "{e}");
 }
 
 #[test]

@@ -18,7 +18,7 @@ use crate::metrics as m;
 use crate::proto;
 use crate::repository::{Models, ServedModel};
 use crate::sessions::{NewSession, SearchSlot, Sessions};
-use lmap_planner::{EpisodeSearch, ModelSpec};
+use lmap_planner::{EpisodeSearch, ModelSpec, SupportMeasure};
 
 /// What is served, for `GetModelInfo`.
 #[derive(Debug, Clone)]
@@ -33,6 +33,9 @@ pub struct ModelIdentity {
     pub precision: String,
     /// Why that precision (`auto: CPU has no AMX-BF16/AVX512-BF16`, `configured: precision = f32`).
     pub precision_reason: String,
+    /// Decoders predicting each (s, z): 1, or more with a decoder ensemble
+    /// (`support_measure = ensemble` needs one).
+    pub decoder_heads: usize,
 }
 
 /// Observation normalizer: z-scores raw observations (None in the backend = identity).
@@ -214,6 +217,17 @@ impl Core {
             &self.cfg,
             &model.spec,
         )?;
+        if settings.support_measure == SupportMeasure::Ensemble && model.identity.decoder_heads < 2
+        {
+            return Err(ServeError::invalid(
+                "overrides.support_measure",
+                format!(
+                    "ensemble needs a model with a decoder ensemble (lmap-train ensemble); model \
+                     {:?} has none",
+                    model.name
+                ),
+            ));
+        }
         let seed = req.seed.unwrap_or_else(rand::random::<u64>);
         let search = EpisodeSearch::new(model.spec, settings.clone(), seed)?;
         let wire = settings_of(&settings);

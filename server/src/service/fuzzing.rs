@@ -163,6 +163,7 @@ fn core(first: u8) -> Core {
         digest: "sha256:fuzz".into(),
         precision: "f32".into(),
         precision_reason: "fuzz".into(),
+        decoder_heads: 1,
     };
     let model = ServedModel::stopped("fuzz", SPEC, identity, normalizer);
     let core = Core::new(cfg, Arc::new(Models::new(vec![model])), sessions);

@@ -156,6 +156,7 @@ pub static SETTINGS: [Setting; 20] = [
     choice!(support_measure => support_measure: SupportMeasure {
         Prior = "prior",
         Reconstruction = "reconstruction",
+        Ensemble = "ensemble",
     }),
 ];
 

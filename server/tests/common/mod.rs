@@ -81,6 +81,7 @@ pub fn fake_backend(knobs: Arc<Knobs>) -> Backend {
             digest: "sha256:fake".into(),
             precision: "f32".into(),
             precision_reason: "fake: configured".into(),
+            decoder_heads: 1,
         },
         normalizer: None,
         factory: Arc::new(move |thread| {

@@ -193,6 +193,13 @@ impl ExpansionBatch {
             BatchStage::Decode => {
                 let n = self.codes.len() * n_out;
                 let d = expect_decoded(resp, spec, n, true, "decode")?;
+                if w.config.support_measure == SupportMeasure::Ensemble && d.r0_spread.is_empty() {
+                    return Err(PlannerError::Response(
+                        "decode: support_measure = ensemble, but the model returned no ensemble \
+                         spread (it has no decoder ensemble: lmap-train ensemble)"
+                            .into(),
+                    ));
+                }
                 self.store(&d, spec, states, tables, disc, w.config);
                 return Ok(None);
             }
@@ -234,6 +241,8 @@ impl ExpansionBatch {
                     }
                     // Sampled codes have mass: the log is finite.
                     SupportMeasure::Prior => -self.priors[r].max(f32::MIN_POSITIVE).ln(),
+                    // Present: checked when the decode came back.
+                    SupportMeasure::Ensemble => d.r0_spread[base],
                 };
                 entries.push(NewEntry {
                     code: self.codes[r],
