@@ -376,6 +376,21 @@ struct EnsembleArgs {
     train: Loop,
 }
 
+/// A warning when `data` (of `digest`) is not the file the checkpoint's VQ-VAE was trained on.
+fn warn_if_not_trained_on(manifest: &Manifest, data: &Path, digest: &str) {
+    if let Some(v) = manifest
+        .vqvae
+        .as_ref()
+        .filter(|v| v.dataset_digest != digest)
+    {
+        eprintln!(
+            "warning: {} is not the file the VQ-VAE was trained on ({})",
+            data.display(),
+            v.dataset
+        );
+    }
+}
+
 fn metadata_env_id(path: &Path) -> Option<String> {
     let file = hdf5::File::open(path).ok()?;
     let ds = file.dataset("metadata/env_id").ok()?;
@@ -546,15 +561,7 @@ fn main() -> Result<()> {
             let manifest = read_manifest(&a.ckpt)?;
             check_dataset_in_child(&a.data, None, Some(manifest.env.max_path_length))?;
             let (tokens, digest) = load_tokens(&a.data, &manifest.env)?;
-            if let Some(v) = &manifest.vqvae {
-                if v.dataset_digest != digest {
-                    eprintln!(
-                        "warning: {} is not the file the VQ-VAE was trained on ({})",
-                        a.data.display(),
-                        v.dataset
-                    );
-                }
-            }
+            warn_if_not_trained_on(&manifest, &a.data, &digest);
             let name = a
                 .data
                 .file_name()
@@ -578,16 +585,7 @@ fn main() -> Result<()> {
             let manifest = read_manifest(&a.ckpt)?;
             check_dataset_in_child(&a.data, None, Some(manifest.env.max_path_length))?;
             let (tokens, digest) = load_tokens(&a.data, &manifest.env)?;
-            if manifest
-                .vqvae
-                .as_ref()
-                .is_some_and(|v| v.dataset_digest != digest)
-            {
-                bail!(
-                    "--data: {} is not the file the VQ-VAE was trained on",
-                    a.data.display()
-                );
-            }
+            warn_if_not_trained_on(&manifest, &a.data, &digest);
             let name = a
                 .data
                 .file_name()
@@ -684,21 +682,23 @@ fn main() -> Result<()> {
             }
             if let Some(e) = &m.ensemble {
                 let t = &e.training;
-                let val: Vec<String> = e
-                    .validation
-                    .iter()
-                    .map(|v| format!("{:.4}", v.get("total").copied().unwrap_or(f64::NAN)))
-                    .collect();
+                let total = |v: &std::collections::BTreeMap<String, f64>| {
+                    v.get("total")
+                        .map_or("-".to_string(), |x| format!("{x:.4}"))
+                };
+                let val = if e.validation_head0.is_empty() {
+                    "no validation split".to_string()
+                } else {
+                    let heads: Vec<String> = e.validation.iter().map(total).collect();
+                    format!(
+                        "val total {} (head 0: {})",
+                        heads.join(", "),
+                        total(&e.validation_head0)
+                    )
+                };
                 println!(
-                    "  ensemble    {} extra decoders, {} steps each (seed {}, {:.0} s wall, {:.0} s CPU); \
-                     val total {} (head 0: {:.4})",
-                    e.extra_heads,
-                    t.steps,
-                    t.seed,
-                    t.wall_seconds,
-                    t.cpu_seconds,
-                    val.join(", "),
-                    e.validation_head0.get("total").copied().unwrap_or(f64::NAN)
+                    "  ensemble    {} extra decoders, {} steps each (seed {}, {:.0} s wall, {:.0} s CPU); {val}",
+                    e.extra_heads, t.steps, t.seed, t.wall_seconds, t.cpu_seconds
                 );
             }
             for (name, v) in [
