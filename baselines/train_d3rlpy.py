@@ -104,13 +104,20 @@ def steps_for_budget(args: argparse.Namespace, dataset: d3rlpy.dataset.MDPDatase
                           experiment_name="calibration", with_timestamp=False,
                           logger_adapter=d3rlpy.logging.FileAdapterFactory(root_dir=str(out)),
                           show_progress=False, save_interval=10**9)
-    t = clock()
+    t, wall, cpu = clock(), time.time(), time.process_time()
     for _ in fitter:
         pass
     rate = args.steps_per_epoch / (clock() - t)
+    # The share of a core the calibration got: a wall-clock calibration starved by other jobs sets too
+    # few steps for the whole budget (a CQL run beside builds got 8 % and trained 1,000 steps of ~6,000).
+    cpu_share = (time.process_time() - cpu) / max(time.time() - wall, 1e-9)
+    if clock is time.time and cpu_share < 0.7:
+        print(f"[{args.algo} s{args.seed}] warning: the calibration got {cpu_share:.0%} of a core, so "
+              f"{rate:.2f} steps/s understates this machine; on a shared machine use --cpu-seconds",
+              file=sys.stderr, flush=True)
     epochs = max(1, int(seconds * rate // args.steps_per_epoch))
     return epochs * args.steps_per_epoch, {"steps": args.steps_per_epoch, "steps_per_s": round(rate, 2),
-                                           "clock": clock.__name__}
+                                           "clock": clock.__name__, "cpu_share": round(cpu_share, 3)}
 
 
 def main() -> int:
