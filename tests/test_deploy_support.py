@@ -10,6 +10,7 @@ fixture that started it.
 
 from __future__ import annotations
 
+import atexit
 import importlib.util
 import os
 import re
@@ -17,6 +18,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from pathlib import Path
@@ -102,19 +104,22 @@ def make_checkpoint(directory: Path, seed: int = 0) -> Path:
     """A small point-mass checkpoint in directory/pointmass (another seed: other weights, another digest); each
     caller gets its own copy of the one trained per seed and session."""
     ck = directory / "pointmass"
-    if seed in _TRAINED and (_TRAINED[seed] / "manifest.json").is_file():
-        shutil.copytree(_TRAINED[seed], ck)
-        return ck
-    train = binary("LMAP_TRAIN_BIN", "lmap-train", "lmap-models")
-    data = directory / "data.hdf5"
-    seeded = ["--seed", str(seed)] if seed else []
-    for args in (["synth", "--out", str(data), "--steps", "3000"],
-                 ["vqvae", "--data", str(data), "--env", "synthetic/pointmass", "--out", str(ck),
-                  "--steps", "30", "--batch-size", "64", "--quiet", *seeded],
-                 ["prior", "--ckpt", str(ck), "--data", str(data), "--steps", "30", "--batch-size", "64", "--quiet",
-                  *seeded]):
-        subprocess.run([str(train), *args], cwd=ROOT, check=True, timeout=600, stdout=subprocess.DEVNULL)
-    _TRAINED[seed] = ck
+    if seed not in _TRAINED or not (_TRAINED[seed] / "manifest.json").is_file():
+        # Trained where no caller edits it (the first caller's copy may be changed by its test).
+        home = Path(tempfile.mkdtemp(prefix=f"lmap-pointmass-s{seed}-"))
+        atexit.register(shutil.rmtree, home, True)
+        trained = home / "pointmass"
+        train = binary("LMAP_TRAIN_BIN", "lmap-train", "lmap-models")
+        data = directory / "data.hdf5"
+        seeded = ["--seed", str(seed)] if seed else []
+        for args in (["synth", "--out", str(data), "--steps", "3000"],
+                     ["vqvae", "--data", str(data), "--env", "synthetic/pointmass", "--out", str(trained),
+                      "--steps", "30", "--batch-size", "64", "--quiet", *seeded],
+                     ["prior", "--ckpt", str(trained), "--data", str(data), "--steps", "30", "--batch-size", "64",
+                      "--quiet", *seeded]):
+            subprocess.run([str(train), *args], cwd=ROOT, check=True, timeout=600, stdout=subprocess.DEVNULL)
+        _TRAINED[seed] = trained
+    shutil.copytree(_TRAINED[seed], ck)
     return ck
 
 

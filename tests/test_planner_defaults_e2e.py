@@ -8,15 +8,20 @@ import json
 import subprocess
 
 import numpy as np
+import pytest
 
+from lmap_client import errors
 from lmap_client.client import PlannerClient
 from test_deploy_support import ROOT, Server, binary, make_checkpoint
 
 
-def planner_defaults(ckpt, *sets: str) -> subprocess.CompletedProcess[str]:
+def lmap_train(*args: str) -> subprocess.CompletedProcess[str]:
     train = binary("LMAP_TRAIN_BIN", "lmap-train", "lmap-models")
-    return subprocess.run([str(train), "planner-defaults", "--ckpt", str(ckpt), *sets], cwd=ROOT,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run([str(train), *args], cwd=ROOT, capture_output=True, text=True, timeout=600)
+
+
+def planner_defaults(ckpt, *sets: str) -> subprocess.CompletedProcess[str]:
+    return lmap_train("planner-defaults", "--ckpt", str(ckpt), *sets)
 
 
 def test_a_models_planner_defaults_apply_to_its_episodes_and_bad_ones_are_refused_by_name(tmp_path):
@@ -59,3 +64,44 @@ def test_a_models_planner_defaults_apply_to_its_episodes_and_bad_ones_are_refuse
     srv = Server(ck, log)
     assert srv.proc.wait(timeout=60) != 0
     assert "planner.depth" in log.read_text()
+
+
+def test_the_ensemble_measure_needs_a_decoder_ensemble_which_lmap_train_adds_and_the_server_serves(tmp_path):
+    ck = make_checkpoint(tmp_path)
+    # Without an ensemble: the tool refuses the measure, and so does the server, for an episode that asks.
+    refused = planner_defaults(ck, "support_measure=ensemble")
+    assert refused.returncode != 0 and "planner.support_measure" in refused.stderr, refused.stderr
+    srv = Server(ck, tmp_path / "plain.log")
+    try:
+        srv.wait_serving()
+        with PlannerClient(srv.address) as client, pytest.raises(errors.InvalidArgument) as ei:
+            client.start_episode(support_penalty=1.0, support_measure="ensemble")
+        assert ei.value.field == "overrides.support_measure"
+    finally:
+        srv.stop()
+
+    # Two extra decoders on the checkpoint's frozen codebook (the same synthetic data it was trained on).
+    data = tmp_path / "ensemble-data.hdf5"
+    assert lmap_train("synth", "--out", str(data), "--steps", "3000").returncode == 0
+    done = lmap_train("ensemble", "--ckpt", str(ck), "--data", str(data), "--heads", "3", "--steps", "20",
+                      "--batch-size", "64", "--quiet")
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["extra_heads"] == 2
+    inspected = lmap_train("inspect", str(ck))
+    assert inspected.returncode == 0 and "2 extra decoders" in inspected.stdout, inspected.stdout
+    assert planner_defaults(ck, "support_penalty=1", "support_measure=ensemble").returncode == 0
+
+    srv = Server(ck, tmp_path / "ensemble.log", "--planner", "iterations=5")
+    try:
+        srv.wait_serving()
+        with PlannerClient(srv.address) as client:
+            d = client.get_model_info().planner_defaults
+            assert (d.support_penalty, d.support_measure) == (1.0, "ensemble")
+            rng = np.random.default_rng(0)
+            with client.episode(seed=1, budget_ms=5000) as ep:
+                assert ep.settings.support_measure == "ensemble"
+                for _ in range(3):
+                    assert np.all(np.isfinite(ep.act(rng.normal(size=4).astype(np.float32))))
+                assert ep.last.stats.iterations == 5
+    finally:
+        srv.stop()
