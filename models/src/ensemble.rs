@@ -25,7 +25,7 @@ use crate::checkpoint::{
 };
 use crate::dataset::TokenDataset;
 use crate::train::{batch_tensors, batch_windows, process_cpu_seconds, AdamW, TrainConfig};
-use crate::vqvae::VqVae;
+use crate::vqvae::{VqLossConfig, VqVae};
 use crate::ModelError;
 
 pub const ENSEMBLE_FILE: &str = "ensemble.safetensors";
@@ -144,25 +144,25 @@ pub fn save_heads(heads: &[Head], path: &Path) -> Result<(), ModelError> {
     write_named_tensors(&named, path)
 }
 
-/// Mean decoder losses of `model` (eval mode) over `windows`, with the codes `encoder` assigns.
+/// Mean decoder losses of `model` (eval mode, the checkpoint's loss weights `cfg`) over `windows`,
+/// with the codes `encoder` assigns.
 fn eval_decoder(
     model: &VqVae,
     encoder: &VqVae,
     data: &TokenDataset,
     windows: &[usize],
+    cfg: &VqLossConfig,
 ) -> BTreeMap<String, f64> {
     let mut sums: BTreeMap<String, f64> = BTreeMap::new();
     if windows.is_empty() {
         return sums;
     }
-    let cfg = crate::vqvae::VqLossConfig::default();
-    let o = data.shape.obs_dim as i64;
     tch::no_grad(|| {
         for chunk in windows.chunks(1024) {
             let (tokens, terminal) = batch_tensors(data, chunk, Device::Cpu);
             let zq = encoder.codebook.lookup(&encoder.codes(&tokens, &terminal));
-            let start = tokens.narrow(1, 0, 1).narrow(2, 1, o).squeeze_dim(1);
-            let l = model.decoder_losses(&start, &zq, &tokens, &terminal, &cfg, false);
+            let start = encoder.start_states(&tokens);
+            let l = model.decoder_losses(&start, &zq, &tokens, &terminal, cfg, false);
             let w = chunk.len() as f64 / windows.len() as f64;
             for (k, v) in [
                 ("total", &l.total),
@@ -244,9 +244,9 @@ pub fn train_ensemble(
         .as_ref()
         .map_or((0.0, cfg.seed), |v| (v.split.fraction, v.split.seed));
     let split = data.split(fraction, split_seed)?;
-    record.validation_head0 = eval_decoder(&ckpt.vqvae, &ckpt.vqvae, data, &split.validation);
     let loss_cfg = manifest.loss.clone();
-    let o = manifest.shape.obs_dim as i64;
+    record.validation_head0 =
+        eval_decoder(&ckpt.vqvae, &ckpt.vqvae, data, &split.validation, &loss_cfg);
     let main_tensors: BTreeMap<String, Tensor> = ckpt.vqvae_vs.variables().into_iter().collect();
     for k in ckpt.heads.len() + 1..heads {
         let began = Instant::now();
@@ -282,7 +282,7 @@ pub fn train_ensemble(
                     .codebook
                     .lookup(&ckpt.vqvae.codes(&tokens, &terminal))
             });
-            let start = tokens.narrow(1, 0, 1).narrow(2, 1, o).squeeze_dim(1);
+            let start = ckpt.vqvae.start_states(&tokens);
             let l = head
                 .vqvae
                 .decoder_losses(&start, &zq, &tokens, &terminal, &loss_cfg, true);
@@ -318,6 +318,7 @@ pub fn train_ensemble(
             &ckpt.vqvae,
             data,
             &split.validation,
+            &loss_cfg,
         ));
         ckpt.heads.push(head);
         record.extra_heads = ckpt.heads.len();

@@ -231,6 +231,12 @@ impl VqVae {
         Tensor::cat(&[tokens.shallow_clone(), terminal.unsqueeze(-1)], -1)
     }
 
+    /// The states windows start from (token 0's state): [B, O] of tokens [B, T, token_dim].
+    pub fn start_states(&self, tokens: &Tensor) -> Tensor {
+        let o = self.shape.obs_dim as i64;
+        tokens.narrow(1, 0, 1).narrow(2, 1, o).squeeze_dim(1)
+    }
+
     /// The same tokens with their return column set to 0 (the dataset mean, normalized).
     pub fn mask_returns(tokens: &Tensor) -> Tensor {
         let masked = tokens.copy();
@@ -350,7 +356,6 @@ impl VqVae {
         cfg: &VqLossConfig,
         train: bool,
     ) -> VqLosses {
-        let o = self.shape.obs_dim as i64;
         let ze_full = self.encode(&Self::input(tokens, terminal), train);
         let ze_mask = self.encode(&Self::input(&Self::mask_returns(tokens), terminal), train);
         let codes = self.codebook.nearest(&ze_mask.detach());
@@ -368,8 +373,14 @@ impl VqVae {
         };
         let zq_bar = self.codebook.lookup(&codes).detach();
 
-        let start = tokens.narrow(1, 0, 1).narrow(2, 1, o).squeeze_dim(1);
-        let dec = self.decoder_losses(&start, &zq_st, tokens, terminal, cfg, train);
+        let dec = self.decoder_losses(
+            &self.start_states(tokens),
+            &zq_st,
+            tokens,
+            terminal,
+            cfg,
+            train,
+        );
         let alignment = match cfg.alignment {
             Alignment::L2 => ze_mask.mse_loss(&ze_full, tch::Reduction::Mean),
             Alignment::L1 => ze_mask.l1_loss(&ze_full, tch::Reduction::Mean),

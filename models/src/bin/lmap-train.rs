@@ -376,8 +376,13 @@ struct EnsembleArgs {
     train: Loop,
 }
 
-/// A warning when `data` (of `digest`) is not the file the checkpoint's VQ-VAE was trained on.
-fn warn_if_not_trained_on(manifest: &Manifest, data: &Path, digest: &str) {
+/// The manifest of the checkpoint `ckpt` and the dataset `data` read for it (checked in a child
+/// first), with its digest and file name; a warning when it is not the file the VQ-VAE was
+/// trained on.
+fn checkpoint_data(ckpt: &Path, data: &Path) -> Result<(Manifest, TokenDataset, String, String)> {
+    let manifest = read_manifest(ckpt)?;
+    check_dataset_in_child(data, None, Some(manifest.env.max_path_length))?;
+    let (tokens, digest) = load_tokens(data, &manifest.env)?;
     if let Some(v) = manifest
         .vqvae
         .as_ref()
@@ -389,6 +394,11 @@ fn warn_if_not_trained_on(manifest: &Manifest, data: &Path, digest: &str) {
             v.dataset
         );
     }
+    let name = data
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    Ok((manifest, tokens, digest, name))
 }
 
 fn metadata_env_id(path: &Path) -> Option<String> {
@@ -558,15 +568,7 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&m.vqvae)?);
         }
         Command::Prior(a) => {
-            let manifest = read_manifest(&a.ckpt)?;
-            check_dataset_in_child(&a.data, None, Some(manifest.env.max_path_length))?;
-            let (tokens, digest) = load_tokens(&a.data, &manifest.env)?;
-            warn_if_not_trained_on(&manifest, &a.data, &digest);
-            let name = a
-                .data
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
+            let (manifest, tokens, digest, name) = checkpoint_data(&a.ckpt, &a.data)?;
             // The prior holds out the trajectories the VQ-VAE held out.
             let default_val = manifest
                 .vqvae_validation
@@ -582,15 +584,7 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&m.prior)?);
         }
         Command::Ensemble(a) => {
-            let manifest = read_manifest(&a.ckpt)?;
-            check_dataset_in_child(&a.data, None, Some(manifest.env.max_path_length))?;
-            let (tokens, digest) = load_tokens(&a.data, &manifest.env)?;
-            warn_if_not_trained_on(&manifest, &a.data, &digest);
-            let name = a
-                .data
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
+            let (_, tokens, digest, name) = checkpoint_data(&a.ckpt, &a.data)?;
             let m = lmap_models::ensemble::train_ensemble(
                 &tokens,
                 &name,
