@@ -763,3 +763,21 @@ fn a_decoder_ensemble_shares_the_codebook_resumes_head_by_head_and_serves_its_sp
     let e = Checkpoint::load(&dir, Device::Cpu).unwrap_err().to_string();
     assert!(e.contains(ENSEMBLE_FILE), "{e}");
 }
+
+/// `lmap-train inspect DIR | head`: the reader leaves before the output ends, and the tool ends as
+/// Unix tools do (by SIGPIPE), not with a panic.
+#[test]
+fn inspect_into_a_pipe_whose_reader_left_ends_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    let zoo = Path::new(env!("CARGO_MANIFEST_DIR")).join("zoo/hopper-mod");
+    let mut child = cmd(&["inspect", zoo.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("lmap-train starts");
+    drop(child.stdout.take()); // the reader is gone before the first line
+    let o = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!stderr.contains("panicked"), "{}", text(&o));
+    assert_eq!(o.status.signal(), Some(libc::SIGPIPE), "{}", text(&o));
+}

@@ -513,6 +513,10 @@ fn validation_summary(v: &ValidationRecord) -> String {
 }
 
 fn main() -> Result<()> {
+    // A reader that goes away (`lmap-train inspect DIR | head`) ends the process quietly, as it ends
+    // other Unix tools; Rust's default (SIGPIPE ignored) makes the next println! panic instead.
+    // SAFETY: restoring a signal's default disposition before any thread exists.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let cli = Cli::parse();
     lmap_models::set_threads(cli.threads);
     match cli.command {
