@@ -1,7 +1,8 @@
 """``python -m lmap_client.collect``: behaviour policies and D4RL-format datasets.
 
 Subcommands: train-sac, rollout, random, replay, pick-medium, build, validate, import, summary.
-Every dataset command validates what it writes and exits non-zero if the file does not pass.
+Every dataset command validates what it writes and exits non-zero if the file does not pass. The numeric
+kernels are pinned (``lmap_client.kernels``) so that a build command gives the same rows on any CPU.
 """
 
 from __future__ import annotations
@@ -12,7 +13,10 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from . import envs  # noqa: F401  (registers the environments)
+from . import kernels
+
+kernels.pin()  # before numpy loads (through envs): a dataset's bytes must not depend on the CPU's kernels
+from . import envs  # noqa: E402, F401  (registers the environments)
 
 if TYPE_CHECKING:
     from .datasets import Dataset

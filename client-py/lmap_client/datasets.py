@@ -28,6 +28,7 @@ Minari datasets into the same layout.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import math
 import pickle
 from collections.abc import Iterator
@@ -148,7 +149,23 @@ def finalize(arrays: dict[str, np.ndarray], metadata: dict[str, Any]) -> Dataset
     meta.setdefault("behaviour_complete_episodes", len(ds.episode_returns(complete_only=True)))
     for key, version in library_versions().items():
         meta.setdefault(key, version)
+    if meta.get("source") in OWN_SOURCES:  # the rows were computed here: by which kernels
+        from . import kernels
+
+        for key, kernel in kernels.in_use().items():
+            meta.setdefault(key, kernel)
     return ds
+
+
+def content_digest(ds: Dataset) -> str:
+    """sha256 of the core arrays alone: equal for two builds of the same rows, whatever versions the
+    files record (the file's own digest changes with its metadata)."""
+    h = hashlib.sha256()
+    for key in CORE_KEYS:
+        a = np.ascontiguousarray(ds.arrays[key])
+        h.update(f"{key}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return "sha256:" + h.hexdigest()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -364,7 +381,8 @@ def summary(ds: Dataset) -> dict[str, Any]:
     returns = ds.episode_returns(complete_only=True)
     out: dict[str, Any] = {"env_id": ds.metadata.get("env_id"), "transitions": len(ds),
                            "episodes": ds.metadata.get("n_episodes"), "complete_episodes": int(returns.size),
-                           "terminated_fraction": float(ds.arrays["terminals"].sum() / max(1, len(ds.episodes())))}
+                           "terminated_fraction": float(ds.arrays["terminals"].sum() / max(1, len(ds.episodes()))),
+                           "content_sha256": content_digest(ds)}
     if returns.size:
         out.update({"return_mean": float(returns.mean()), "return_median": float(np.median(returns)),
                     "return_min": float(returns.min()), "return_max": float(returns.max())})

@@ -164,3 +164,35 @@ def test_replay_of_a_resumed_run_keeps_episodes_whole(tmp_path):
     assert ds.metadata["resume_cuts"] <= 1
     with pytest.raises(ValueError, match="past step 599"):
         replay(run, 599)
+
+
+def test_a_rollout_gives_the_same_rows_whatever_kernels_the_cpu_would_pick(tmp_path):
+    """OPENBLAS_CORETYPE=Prescott stands for a CPU on which OpenBLAS would choose other kernels (an AVX-512
+    machine picks SkylakeX): the build pins the AVX2 ones, so the rows stay those of an AVX2 machine."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from lmap_client.datasets import content_digest
+
+    actor = Path(__file__).resolve().parents[1] / "policies" / "sac-hopper-mod-s0" / "actors" / "step_00110000.npz"
+    base = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES",
+                                                            "LMAP_NATIVE_KERNELS")}
+
+    def rollout_file(name, **env):
+        out = tmp_path / f"{name}.hdf5"
+        subprocess.run([sys.executable, "-m", "lmap_client.collect", "rollout", "--actor", str(actor), "--env", ENV,
+                        "--steps", "300", "--seed", "0", "--out", str(out)],
+                       env={**base, **env}, check=True, capture_output=True)
+        return check_file(out)
+
+    here = rollout_file("here")
+    other_cpu = rollout_file("other-cpu", OPENBLAS_CORETYPE="Prescott")
+    unpinned = rollout_file("unpinned", OPENBLAS_CORETYPE="Prescott", LMAP_NATIVE_KERNELS="1")
+    assert content_digest(other_cpu) == content_digest(here)
+    assert other_cpu.metadata["blas_kernel"] == here.metadata["blas_kernel"] == "Haswell"
+    assert other_cpu.metadata["kernels_pinned"] == "yes"
+    # The stand-in is a real difference: left to choose, those kernels give other rows from the first action.
+    assert unpinned.metadata["blas_kernel"] == "Katmai" and unpinned.metadata["kernels_pinned"] == "no"
+    assert not np.array_equal(unpinned.arrays["actions"][0], here.arrays["actions"][0])
