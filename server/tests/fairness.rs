@@ -1,6 +1,11 @@
 //! Heavy requests do not starve the other episodes, on the real planner thread with a manual
-//! clock: the fake model advances the clock by a cost per pass and per row, so deadlines, soft
-//! deadlines and the learned costs are all virtual and nothing depends on the machine's speed.
+//! clock. Everything is virtual, so the debug and the release build see the same schedule on
+//! any machine: the fake model advances the clock by a cost per pass and per row; the warm-up
+//! that seeds the deadline margin is timed on that clock; and each episode asks again from the
+//! planner thread itself, at the instant its search is put back (back to back, as a client on a
+//! fast environment), so no real thread's speed decides when a request arrives. (When episodes
+//! were threads of their own, a release build failed 6 of 6 runs on a quiet machine: its fast
+//! planner thread ran passes before the episodes had asked again.)
 //!
 //! Sixteen normal episodes (the server's default planner, 100 ms budget, 100 iterations) and
 //! three heavy ones (every code at every state, 64 outcomes, a long budget) call Act back to
@@ -9,10 +14,11 @@
 //! with a search past the root at least 60 % of the time (a decision whose round cannot be
 //! served in time answers early with what it has, 70–75 % here); the heavy episodes are answered
 //! too. (Before the scheduling by priority, the cut decisions' overshoot counted in the margin,
-//! the bounded share of a pass and the early answers, about 20 % were late; now 0–0.2 %.)
+//! the bounded share of a pass and the early answers, about 20 % were late; now none of 538,
+//! 470 of them past the root: every run and build gives the same schedule.)
 
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::sync::{mpsc, Arc, Condvar, Mutex, Weak};
+use std::time::{Duration, Instant};
 
 use lmap_planner::fake::{RandomWorld, WorldEvaluator};
 use lmap_planner::{
@@ -20,8 +26,10 @@ use lmap_planner::{
     ModelSpec, PlannerConfig,
 };
 use lmap_server::config::{ExecutorConfig, ServerConfig};
-use lmap_server::executor::{ActJob, Executor};
+use lmap_server::error::ServeError;
+use lmap_server::executor::{ActJob, ActOutcome, ExecState, Executor, Placement};
 use lmap_server::sessions::SearchSlot;
+use tokio::sync::oneshot;
 
 const SPEC: ModelSpec = ModelSpec {
     obs_dim: 4,
@@ -30,10 +38,44 @@ const SPEC: ModelSpec = ModelSpec {
     codebook_size: 32,
 };
 
+/// Holds the planner thread's next pass while the episodes make their first requests, so that
+/// they all arrive at one virtual instant, after the warm-up (when the server would start
+/// serving), and all but the first are seen by the same loop.
+#[derive(Default)]
+struct Gate {
+    state: Mutex<(bool, bool)>, // (closed, a pass is waiting)
+    changed: Condvar,
+}
+
+impl Gate {
+    fn set_closed(&self, closed: bool) {
+        self.state.lock().unwrap().0 = closed;
+        self.changed.notify_all();
+    }
+    /// Returns once a pass waits at the closed gate.
+    fn until_held(&self) {
+        let mut st = self.state.lock().unwrap();
+        while !st.1 {
+            st = self.changed.wait(st).unwrap();
+        }
+    }
+    /// Where a pass waits while the gate is closed.
+    fn pass(&self) {
+        let mut st = self.state.lock().unwrap();
+        st.1 = st.0;
+        self.changed.notify_all();
+        while st.0 {
+            st = self.changed.wait(st).unwrap();
+        }
+        st.1 = false;
+    }
+}
+
 /// The fake model, charging 200 µs per pass and 4 µs per row to the manual clock.
 struct Timed {
     inner: WorldEvaluator<RandomWorld>,
     clock: ManualClock,
+    gate: Arc<Gate>,
 }
 
 impl Evaluator for Timed {
@@ -41,20 +83,111 @@ impl Evaluator for Timed {
         SPEC
     }
     fn evaluate(&mut self, r: &ModelRequest) -> Result<ModelResponse, EvalError> {
+        self.gate.pass();
         let rows = r.rows(SPEC.obs_dim) as u64;
         self.clock.advance(Duration::from_micros(200 + 4 * rows));
         self.inner.evaluate(r)
     }
 }
 
-/// Where an episode's search waits between its decisions.
-#[derive(Default)]
-struct Slot(Mutex<Option<EpisodeSearch>>);
+/// One Act: when it arrived, when its search was put back, and its answer.
+struct Call {
+    arrived: Instant,
+    back: Option<Instant>,
+    answer: oneshot::Receiver<Result<ActOutcome, ServeError>>,
+}
 
-impl SearchSlot for Slot {
+/// One episode calling Act back to back until the clock reaches `until`. Its search waits here
+/// between decisions, and its next Act is submitted when the executor puts the search back.
+struct Episode {
+    me: Weak<Episode>,
+    ex: Weak<Executor>,
+    on: Placement,
+    clock: ManualClock,
+    seed: u64,
+    budget: Duration,
+    until: Instant,
+    calls: Mutex<Vec<Call>>,
+    decisions: Mutex<u64>,
+    finished: mpsc::Sender<()>,
+}
+
+impl Episode {
+    fn ask(&self, search: EpisodeSearch, calls: &mut Vec<Call>) {
+        let (tx, rx) = oneshot::channel();
+        let arrived = self.clock.now();
+        let k = calls.len() as u64 + 1;
+        let job = ActJob {
+            slot: self.me.upgrade().expect("the episode lives"),
+            search,
+            obs: vec![
+                (self.seed + k) as f32 * 0.07 % 1.0,
+                0.25,
+                -0.5,
+                k as f32 * 0.01 % 1.0,
+            ],
+            arrived,
+            deadline: arrived + self.budget,
+            iteration_cap: Some(config_cap(self.seed)),
+            executed: 0,
+            execute_next: 1,
+            reply: tx,
+            span: tracing::Span::none(),
+        };
+        let ex = self.ex.upgrade().expect("the executor lives");
+        if ex.submit(&self.on, job).is_err() {
+            panic!("the planner queue refused a job");
+        }
+        calls.push(Call {
+            arrived,
+            back: None,
+            answer: rx,
+        });
+    }
+
+    /// What its calls got, once it has finished.
+    fn tally(&self, settle: Instant) -> Tally {
+        let mut tally = Tally::default();
+        for call in self.calls.lock().unwrap().iter_mut() {
+            match call.answer.try_recv() {
+                Ok(Ok(out)) => {
+                    tally.decisions += 1;
+                    let back = call.back.expect("an answered search was put back");
+                    let late = out.hard_cut || back > call.arrived + self.budget;
+                    tally.late += usize::from(late);
+                    if call.arrived >= settle {
+                        tally.settled += 1;
+                        tally.settled_late += usize::from(late);
+                    }
+                    tally.cut += usize::from(out.hard_cut);
+                    tally.deep += usize::from(out.decision.stats.iterations > 1);
+                    tally.fallbacks += usize::from(out.decision.stats.prior_fallback);
+                }
+                Ok(Err(_)) | Err(_) => tally.errors += 1,
+            }
+        }
+        tally
+    }
+}
+
+impl SearchSlot for Episode {
     fn put_back(&self, search: EpisodeSearch, decided: Option<usize>) -> u64 {
-        *self.0.lock().unwrap() = Some(search);
-        u64::from(decided.is_some())
+        let now = self.clock.now();
+        let mut calls = self.calls.lock().unwrap();
+        if let Some(c) = calls.last_mut() {
+            c.back = Some(now);
+        }
+        let decisions = {
+            let mut d = self.decisions.lock().unwrap();
+            *d += u64::from(decided.is_some());
+            *d
+        };
+        if now < self.until {
+            self.ask(search, &mut calls);
+        } else {
+            let _ = self.finished.send(());
+        }
+        decisions
     }
 }
 
@@ -76,70 +209,50 @@ struct Tally {
     fallbacks: usize,
 }
 
-/// One episode calling Act back to back until the clock reaches `until`.
-fn episode(
-    ex: Arc<Executor>,
-    clock: ManualClock,
-    config: PlannerConfig,
-    seed: u64,
-    budget: Duration,
-    until: std::time::Instant,
-) -> Tally {
-    let slot = Arc::new(Slot::default());
-    let on = ex.place();
-    let mut search =
-        Some(EpisodeSearch::with_clock(SPEC, config, seed, Box::new(clock.clone())).unwrap());
-    let mut tally = Tally::default();
-    let settle = clock.now() + SETTLE;
-    let mut k = 0u64;
-    while clock.now() < until {
-        let s = search.take().expect("the search came back");
-        let (tx, rx) = tokio::sync::oneshot::channel();
-        let arrived = clock.now();
-        k += 1;
-        let job = ActJob {
-            slot: slot.clone(),
-            search: s,
-            obs: vec![
-                (seed + k) as f32 * 0.07 % 1.0,
-                0.25,
-                -0.5,
-                k as f32 * 0.01 % 1.0,
-            ],
-            arrived,
-            deadline: arrived + budget,
-            iteration_cap: Some(config_cap(seed)),
-            executed: 0,
-            execute_next: 1,
-            reply: tx,
-            span: tracing::Span::none(),
-        };
-        if ex.submit(&on, job).is_err() {
-            panic!("the planner queue refused a job");
-        }
-        match rx.blocking_recv().expect("an answer") {
-            Ok(out) => {
-                tally.decisions += 1;
-                let now = clock.now();
-                let late = out.hard_cut || now > arrived + budget;
-                tally.late += usize::from(late);
-                if arrived >= settle {
-                    tally.settled += 1;
-                    tally.settled_late += usize::from(late);
-                }
-                if out.hard_cut {
-                    tally.cut += 1;
-                }
-                if out.decision.stats.iterations > 1 {
-                    tally.deep += 1;
-                }
-                tally.fallbacks += usize::from(out.decision.stats.prior_fallback);
-            }
-            Err(_) => tally.errors += 1,
-        }
-        search = slot.0.lock().unwrap().take();
+/// Runs `episodes` (config, seed, budget) against the timed executor for `length` of virtual
+/// time and returns each one's tally.
+fn run(episodes: Vec<(PlannerConfig, u64, Duration)>, length: Duration) -> Vec<Tally> {
+    let clock = ManualClock::new();
+    let gate = Arc::new(Gate::default());
+    let ex = timed_executor(&clock, &gate);
+    let (finished, all_finished) = mpsc::channel();
+    let mut state = ex.state();
+    while *state.borrow_and_update() != ExecState::Ready {
+        std::thread::sleep(Duration::from_millis(1));
     }
-    tally
+    gate.set_closed(true);
+    let until = clock.now() + length;
+    let settle = clock.now() + SETTLE;
+    let mut started = Vec::new();
+    for (i, (config, seed, budget)) in episodes.into_iter().enumerate() {
+        let episode = Arc::new_cyclic(|me| Episode {
+            me: me.clone(),
+            ex: Arc::downgrade(&ex),
+            on: ex.place(),
+            clock: clock.clone(),
+            seed,
+            budget,
+            until,
+            calls: Mutex::new(Vec::new()),
+            decisions: Mutex::new(0),
+            finished: finished.clone(),
+        });
+        let search =
+            EpisodeSearch::with_clock(SPEC, config, seed, Box::new(clock.clone())).unwrap();
+        episode.ask(search, &mut episode.calls.lock().unwrap());
+        if i == 0 {
+            gate.until_held(); // the first request's pass: the rest wait in the queue for the next loop
+        }
+        started.push(episode);
+    }
+    gate.set_closed(false);
+    for _ in &started {
+        all_finished
+            .recv_timeout(Duration::from_secs(600))
+            .expect("every episode reaches the end of its virtual time");
+    }
+    ex.shutdown();
+    started.iter().map(|e| e.tally(settle)).collect()
 }
 
 /// How long the start counts as settling.
@@ -155,7 +268,7 @@ fn config_cap(seed: u64) -> u32 {
 }
 
 /// The planner thread on the timed fake model, with the server's executor defaults.
-fn timed_executor(clock: &ManualClock) -> Arc<Executor> {
+fn timed_executor(clock: &ManualClock, gate: &Arc<Gate>) -> Arc<Executor> {
     let cfg = ExecutorConfig {
         // One thread: the fake model advances one clock.
         planner_threads: 1,
@@ -165,12 +278,13 @@ fn timed_executor(clock: &ManualClock) -> Arc<Executor> {
         warmup: true,
         ..ExecutorConfig::default()
     };
-    let factory_clock = clock.clone();
+    let (factory_clock, gate) = (clock.clone(), gate.clone());
     Arc::new(Executor::start_with_clock(
         Arc::new(move |_thread| {
             Ok(Box::new(Timed {
                 inner: WorldEvaluator::new(RandomWorld::new(SPEC, 11)),
                 clock: factory_clock.clone(),
+                gate: gate.clone(),
             }) as Box<dyn Evaluator>)
         }),
         SPEC,
@@ -181,8 +295,6 @@ fn timed_executor(clock: &ManualClock) -> Arc<Executor> {
 
 #[test]
 fn heavy_requests_do_not_starve_the_other_episodes() {
-    let clock = ManualClock::new();
-    let ex = timed_executor(&clock);
     let normal = ServerConfig::default_planner();
     let heavy = PlannerConfig {
         root_candidates: 32,
@@ -190,21 +302,16 @@ fn heavy_requests_do_not_starve_the_other_episodes() {
         outcome_samples: 64,
         ..ServerConfig::default_planner()
     };
-    let until = clock.now() + Duration::from_secs(3);
-    let mut threads = Vec::new();
-    for i in 0..19u64 {
-        let (ex, clock) = (ex.clone(), clock.clone());
-        let (config, seed, budget) = if i < 16 {
-            (normal.clone(), i, Duration::from_millis(100))
-        } else {
-            (heavy.clone(), 100 + i, Duration::from_millis(1500))
-        };
-        threads.push(std::thread::spawn(move || {
-            episode(ex, clock, config, seed, budget, until)
-        }));
-    }
-    let tallies: Vec<Tally> = threads.into_iter().map(|t| t.join().unwrap()).collect();
-    ex.shutdown();
+    let episodes = (0..19u64)
+        .map(|i| {
+            if i < 16 {
+                (normal.clone(), i, Duration::from_millis(100))
+            } else {
+                (heavy.clone(), 100 + i, Duration::from_millis(1500))
+            }
+        })
+        .collect();
+    let tallies = run(episodes, Duration::from_secs(3));
     let sum = |f: fn(&Tally) -> usize, r: std::ops::Range<usize>| -> usize {
         tallies[r].iter().map(f).sum()
     };
@@ -242,24 +349,23 @@ fn heavy_requests_do_not_starve_the_other_episodes() {
 
 /// Far more episodes than the thread can expand roots for within their budget: each decision
 /// is still answered, on time, either by its tree or, when the root would come too late, from
-/// the prior (two one-row calls); none is DEADLINE_EXCEEDED, few late. (Without the fallback,
-/// 20 of 4,237 decisions failed and 97 % of the settled ones were late; with it, about 60 % of
-/// 8,000 fall back.)
+/// the prior (two one-row calls); none is DEADLINE_EXCEEDED, few late. All 64 ask at the same
+/// instant after the warm-up. (Without the fallback, 20 of 4,237 decisions failed and 97 % of
+/// the settled ones were late; with it, 5,403 of 8,533 fall back and none of the settled ones
+/// is late. Judging the first loops at their mean rather than the slowest, 4 of the first 64
+/// failed.)
 #[test]
 fn an_overloaded_thread_answers_every_decision_falling_back_to_the_prior() {
-    let clock = ManualClock::new();
-    let ex = timed_executor(&clock);
-    let until = clock.now() + Duration::from_secs(2);
-    let threads: Vec<_> = (0..64u64)
+    let episodes = (0..64u64)
         .map(|seed| {
-            let (ex, clock) = (ex.clone(), clock.clone());
-            let config = ServerConfig::default_planner();
-            let budget = Duration::from_millis(30);
-            std::thread::spawn(move || episode(ex, clock, config, seed, budget, until))
+            (
+                ServerConfig::default_planner(),
+                seed,
+                Duration::from_millis(30),
+            )
         })
         .collect();
-    let tallies: Vec<Tally> = threads.into_iter().map(|t| t.join().unwrap()).collect();
-    ex.shutdown();
+    let tallies = run(episodes, Duration::from_secs(2));
     let sum = |f: fn(&Tally) -> usize| -> usize { tallies.iter().map(f).sum() };
     let (decisions, errors, fallbacks, deep) = (
         sum(|t| t.decisions),

@@ -67,7 +67,7 @@ pub(super) fn thread_main(
         };
         if first {
             if cfg.warmup {
-                match warmup(evaluator.as_mut(), &spec, &cfg) {
+                match warmup(evaluator.as_mut(), &spec, &cfg, clock.as_ref()) {
                     Ok(t) => margins.seed(t),
                     Err(e) => return fail_all(&rx, &state, &depth, format!("warm-up failed: {e}")),
                 }
@@ -140,13 +140,15 @@ fn warmup(
     ev: &mut dyn Evaluator,
     spec: &ModelSpec,
     cfg: &ExecutorConfig,
+    clock: &dyn Clock,
 ) -> Result<Duration, String> {
     let max = if cfg.max_batch_rows == 0 {
         64
     } else {
         cfg.max_batch_rows as usize
     };
-    let t0 = Instant::now();
+    // Timed on the executor's clock, like the deadlines the margin it seeds is for.
+    let t0 = clock.now();
     let mut round = Duration::ZERO;
     for b in buckets(max) {
         let states = vec![0.0f32; b * spec.obs_dim];
@@ -170,13 +172,14 @@ fn warmup(
                 outcomes: Some(codes),
             },
         ];
-        let t = Instant::now();
+        let t = clock.now();
         for r in &reqs {
             ev.evaluate(r).map_err(|e| e.to_string())?;
         }
-        round = t.elapsed();
+        round = clock.now().saturating_duration_since(t);
     }
-    tracing::info!(seconds = t0.elapsed().as_secs_f64(), buckets = ?buckets(max), "warm-up done");
+    let seconds = clock.now().saturating_duration_since(t0).as_secs_f64();
+    tracing::info!(seconds, buckets = ?buckets(max), "warm-up done");
     Ok(round)
 }
 
@@ -553,11 +556,14 @@ impl Loop<'_> {
     }
 
     /// The 90th percentile of the recent loops' times, seconds, once [`PERCENTILE_LOOPS`] are
-    /// timed (0 before: the mean alone). Not the slowest, and not over a few loops, where it is
-    /// the slowest: one stalled loop would make every search answer early for many loops after.
+    /// timed; before, the slowest of the few (0 before the first). Not the slowest once there
+    /// are enough: one stalled loop would make every search answer early for many loops after.
+    /// At the start it is the right caution: 64 episodes asking at once after the warm-up, their
+    /// first loops each longer than the last, were judged at the mean and 4 of them answered
+    /// DEADLINE_EXCEEDED (`server/tests/fairness.rs`, whose schedule is virtual).
     fn slow_loop_secs(&self) -> f64 {
         if self.recent_loops.len() < PERCENTILE_LOOPS {
-            return 0.0;
+            return self.recent_loops.iter().copied().fold(0.0, f64::max);
         }
         let mut v: Vec<f64> = self.recent_loops.iter().copied().collect();
         v.sort_by(f64::total_cmp);
