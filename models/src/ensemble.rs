@@ -24,7 +24,9 @@ use crate::checkpoint::{
     Checkpoint, Manifest, TrainingRecord,
 };
 use crate::dataset::TokenDataset;
-use crate::train::{batch_tensors, batch_windows, process_cpu_seconds, AdamW, TrainConfig};
+use crate::train::{
+    batch_tensors, batch_windows, mean_over_windows, process_cpu_seconds, AdamW, TrainConfig,
+};
 use crate::vqvae::{VqLossConfig, VqVae};
 use crate::ModelError;
 
@@ -144,6 +146,9 @@ pub fn save_heads(heads: &[Head], path: &Path) -> Result<(), ModelError> {
     write_named_tensors(&named, path)
 }
 
+/// The decoder terms a head's training log and validation report.
+const LOGGED: [&str; 4] = ["total", "reconstruction", "returns", "next_state"];
+
 /// Mean decoder losses of `model` (eval mode, the checkpoint's loss weights `cfg`) over `windows`,
 /// with the codes `encoder` assigns.
 fn eval_decoder(
@@ -153,28 +158,16 @@ fn eval_decoder(
     windows: &[usize],
     cfg: &VqLossConfig,
 ) -> BTreeMap<String, f64> {
-    let mut sums: BTreeMap<String, f64> = BTreeMap::new();
-    if windows.is_empty() {
-        return sums;
-    }
-    tch::no_grad(|| {
-        for chunk in windows.chunks(1024) {
-            let (tokens, terminal) = batch_tensors(data, chunk, Device::Cpu);
-            let zq = encoder.codebook.lookup(&encoder.codes(&tokens, &terminal));
-            let start = encoder.start_states(&tokens);
-            let l = model.decoder_losses(&start, &zq, &tokens, &terminal, cfg, false);
-            let w = chunk.len() as f64 / windows.len() as f64;
-            for (k, v) in [
-                ("total", &l.total),
-                ("reconstruction", &l.reconstruction),
-                ("returns", &l.returns),
-                ("next_state", &l.next_state),
-            ] {
-                *sums.entry(k.into()).or_default() += w * v.double_value(&[]);
-            }
-        }
-    });
-    sums
+    mean_over_windows(data, windows, Device::Cpu, |tokens, terminal| {
+        let zq = encoder.codebook.lookup(&encoder.codes(tokens, terminal));
+        let start = encoder.start_states(tokens);
+        let l = model.decoder_losses(&start, &zq, tokens, terminal, cfg, false);
+        l.named()
+            .into_iter()
+            .filter(|(name, _)| LOGGED.contains(name))
+            .map(|(name, v)| (name, v.double_value(&[])))
+            .collect()
+    })
 }
 
 /// Trains heads until the checkpoint in `dir` has `heads` in all (the VQ-VAE's decoder and
@@ -291,15 +284,12 @@ pub fn train_ensemble(
             opt.clip_and_step(cfg);
             let done = step + 1;
             if done.is_multiple_of(250) || done == cfg.steps {
-                last = [
-                    ("total", &l.total),
-                    ("reconstruction", &l.reconstruction),
-                    ("returns", &l.returns),
-                    ("next_state", &l.next_state),
-                ]
-                .into_iter()
-                .map(|(name, v)| (name.to_string(), v.double_value(&[])))
-                .collect();
+                last = l
+                    .named()
+                    .into_iter()
+                    .filter(|(name, _)| LOGGED.contains(name))
+                    .map(|(name, v)| (name.to_string(), v.double_value(&[])))
+                    .collect();
                 if cfg.progress {
                     eprintln!(
                         "ensemble head {k}/{} step {done}/{} loss {:.4} rec {:.4} returns {:.4}",

@@ -348,21 +348,37 @@ pub fn eval_vqvae(
     loss: &crate::vqvae::VqLossConfig,
 ) -> BTreeMap<String, f64> {
     let device = model.codebook.embedding.device();
-    let mut sums: BTreeMap<String, f64> = BTreeMap::new();
-    let chunks: Vec<&[usize]> = windows.chunks(1024).collect();
-    for chunk in &chunks {
-        let (tokens, terminal) = batch_tensors(data, chunk, device);
-        let l = tch::no_grad(|| model.losses(&tokens, &terminal, loss, false));
-        let w = chunk.len() as f64 / windows.len() as f64;
-        for (k, v) in [
+    mean_over_windows(data, windows, device, |tokens, terminal| {
+        let l = model.losses(tokens, terminal, loss, false);
+        [
             ("total", &l.total),
-            ("reconstruction", &l.reconstruction),
+            ("reconstruction", &l.decoder.reconstruction),
             ("alignment", &l.alignment),
             ("commitment", &l.commitment),
-        ] {
-            *sums.entry(k.into()).or_default() += v.double_value(&[]) * w;
+        ]
+        .map(|(k, v)| (k, v.double_value(&[])))
+        .to_vec()
+    })
+}
+
+/// The mean over `windows` of the named losses that `losses` gives for a batch, computed 1,024
+/// windows at a time without gradients (each batch weighted by its share of the windows).
+pub(crate) fn mean_over_windows(
+    data: &TokenDataset,
+    windows: &[usize],
+    device: Device,
+    mut losses: impl FnMut(&Tensor, &Tensor) -> Vec<(&'static str, f64)>,
+) -> BTreeMap<String, f64> {
+    let mut sums: BTreeMap<String, f64> = BTreeMap::new();
+    tch::no_grad(|| {
+        for chunk in windows.chunks(1024) {
+            let (tokens, terminal) = batch_tensors(data, chunk, device);
+            let w = chunk.len() as f64 / windows.len() as f64;
+            for (k, v) in losses(&tokens, &terminal) {
+                *sums.entry(k.into()).or_default() += v * w;
+            }
         }
-    }
+    });
     sums
 }
 
@@ -1054,24 +1070,22 @@ pub fn train_vqvae(
                 .int64_value(&[]);
             let rate = (done - start) as f64 * tokens_per_step
                 / run.progress.began.elapsed().as_secs_f64();
-            last = [
-                ("total", l.total.double_value(&[])),
-                ("reconstruction", l.reconstruction.double_value(&[])),
-                ("terminal", l.terminal.double_value(&[])),
-                ("returns", l.returns.double_value(&[])),
-                ("next_state", l.next_state.double_value(&[])),
-                ("first_action", l.first_action.double_value(&[])),
-                ("alignment", l.alignment.double_value(&[])),
-                ("commitment", l.commitment.double_value(&[])),
-                ("perplexity", perplexity),
-                ("codes_used_in_batch", used as f64),
-                ("near_dead_codes", dead as f64),
-                ("restarted_codes", restarted_total as f64),
-                ("grad_norm", grad_norm),
-            ]
-            .into_iter()
-            .map(|(k, v)| (k.to_string(), v))
-            .collect();
+            let decoder = l.decoder.named().into_iter().skip(1); // the VQ-VAE's own total first
+            last = [("total", &l.total)]
+                .into_iter()
+                .chain(decoder)
+                .map(|(k, v)| (k, v.double_value(&[])))
+                .chain([
+                    ("alignment", l.alignment.double_value(&[])),
+                    ("commitment", l.commitment.double_value(&[])),
+                    ("perplexity", perplexity),
+                    ("codes_used_in_batch", used as f64),
+                    ("near_dead_codes", dead as f64),
+                    ("restarted_codes", restarted_total as f64),
+                    ("grad_norm", grad_norm),
+                ])
+                .map(|(k, v)| (k.to_string(), v))
+                .collect();
             let val = if evaluate {
                 let v = eval_vqvae(&mut model, data, &split.validation, &loss_cfg);
                 run.observe(done, &v, &vs);

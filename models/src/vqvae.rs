@@ -167,12 +167,9 @@ pub struct VqVae {
 
 /// Every term of the training loss, as tensors (scalars) so that `total` can be back-propagated.
 pub struct VqLosses {
+    /// The decoder's terms plus the alignment and the weighted commitment.
     pub total: Tensor,
-    pub reconstruction: Tensor,
-    pub terminal: Tensor,
-    pub returns: Tensor,
-    pub next_state: Tensor,
-    pub first_action: Tensor,
+    pub decoder: DecoderLosses,
     pub alignment: Tensor,
     pub commitment: Tensor,
     /// [B, T] chosen codes.
@@ -188,6 +185,20 @@ pub struct DecoderLosses {
     pub returns: Tensor,
     pub next_state: Tensor,
     pub first_action: Tensor,
+}
+
+impl DecoderLosses {
+    /// The terms by the names the metrics log them under, `total` first.
+    pub fn named(&self) -> [(&'static str, &Tensor); 6] {
+        [
+            ("total", &self.total),
+            ("reconstruction", &self.reconstruction),
+            ("terminal", &self.terminal),
+            ("returns", &self.returns),
+            ("next_state", &self.next_state),
+            ("first_action", &self.first_action),
+        ]
+    }
 }
 
 impl VqVae {
@@ -389,11 +400,7 @@ impl VqVae {
         let total = &dec.total + &alignment + &commitment * cfg.commitment;
         VqLosses {
             total,
-            reconstruction: dec.reconstruction,
-            terminal: dec.terminal,
-            returns: dec.returns,
-            next_state: dec.next_state,
-            first_action: dec.first_action,
+            decoder: dec,
             alignment,
             commitment,
             codes,
