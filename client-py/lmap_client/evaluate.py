@@ -24,7 +24,10 @@ import os
 import sys
 from pathlib import Path
 
-from .farm import (
+from . import kernels
+
+kernels.pin()  # before numpy loads (through farm): an actor's episodes must not depend on the CPU's kernels
+from .farm import (  # noqa: E402
     FarmConfig,
     evaluate,
     evaluate_models,

@@ -6,7 +6,9 @@ product grows into a different trajectory. numpy picks its kernels by the CPU it
 same ``collect build`` under OpenBLAS's Haswell and Katmai kernels differs from the first action on, and
 ``hopper-mod-medium``, built on an AVX-512 machine, rebuilds to other episodes on an AVX2 one.
 
-``pin()`` selects the AVX2 paths, which every machine this project runs on has, before numpy loads.
+``pin()`` selects the AVX2 paths, which every machine this project runs on has, before numpy loads;
+``python -m lmap_client.collect`` (datasets) and ``python -m lmap_client.evaluate`` (an actor policy's
+episodes, e.g. the baselines') call it first.
 It leaves the kernels alone where the CPU lacks AVX2 or FMA, or where ``LMAP_NATIVE_KERNELS=1`` asks for
 the CPU's own (e.g. to reproduce a dataset built before the pin). ``in_use()`` says what numpy actually
 runs; every dataset records it in its metadata, so a rebuild that differs says why.
