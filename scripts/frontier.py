@@ -10,6 +10,9 @@ Each point: EPISODES episodes (env seeds SEED..) per checkpoint, the server's de
 defaults included) at that budget, one env worker. Writes OUT/frontier.csv (one row per budget and per seed),
 OUT/frontier.md (the pooled table) and OUT/frontier.png. Scores are D4RL normalized where the environment has a
 reference, else raw returns. Budget-limited results depend on the CPU: the table names it.
+
+Resumable: each finished point is kept in OUT/points/ (its episodes' scores and its decisions' iterations), and
+a rerun with the same arguments measures only the points not there yet. Points run in the order given.
 """
 
 from __future__ import annotations
@@ -70,29 +73,45 @@ def main() -> None:
     from lmap_client.farm import FarmConfig, evaluate
 
     args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "points").mkdir(exist_ok=True)
     rows: list[dict] = []
     scores: dict[str, list[float]] = {}  # point ("nosearch" or the budget) -> every episode's score
     iterations: dict[str, list[float]] = {}  # point -> every decision's iterations
     for seed_i, ck in enumerate(args.checkpoint):
         env_id = json.loads((ck / "manifest.json").read_text())["env"]["env_id"]
-        with serve(ck, args.out / f"server-{seed_i}.log", args.precision, [], args.server_bin) as address:
-            points = [("nosearch", 100, {"no_search": True})] + [(str(b), b, {}) for b in budgets]
-            for point, budget, overrides in points:
-                cfg = FarmConfig(env_id=env_id, policy="lmap", episodes=args.episodes, workers=1, seed=args.seed,
-                                 servers=[address], budget_ms=budget, overrides=overrides)
-                result = evaluate(cfg, progress=False)
-                ok = [r for r in result.rows if not r.get("error")]
-                ep_scores = [score_of(r) for r in ok]
-                its = [float(i) for r in ok for i in r.get("_iterations", [])]
-                scores.setdefault(point, []).extend(ep_scores)
-                iterations.setdefault(point, []).extend(its)
-                lat = result.summary.get("latency_ms") or {}
-                rows.append({"checkpoint": str(ck), "point": point, "budget_ms": budget, "episodes": len(ok),
-                             "failed": len(result.rows) - len(ok), "score_mean": float(np.mean(ep_scores)),
-                             "iterations_mean": float(np.mean(its)) if its else 0.0,
-                             "latency_p50_ms": lat.get("p50", ""), "latency_p99_ms": lat.get("p99", "")})
-                print(f"{ck} {point:>8}: score {np.mean(ep_scores):8.2f}  iterations {rows[-1]['iterations_mean']:6.1f}"
-                      f"  failed {rows[-1]['failed']}", flush=True)
+        points = [("nosearch", 100, {"no_search": True})] + [(str(b), b, {}) for b in budgets]
+        done = {point: args.out / "points" / f"{seed_i}-{point}.json" for point, _, _ in points}
+        todo = [p for p in points if not done[p[0]].exists()]
+        if todo:
+            with serve(ck, args.out / f"server-{seed_i}.log", args.precision, [], args.server_bin) as address:
+                for point, budget, overrides in todo:
+                    cfg = FarmConfig(env_id=env_id, policy="lmap", episodes=args.episodes, workers=1,
+                                     seed=args.seed, servers=[address], budget_ms=budget, overrides=overrides)
+                    result = evaluate(cfg, progress=False)
+                    ok = [r for r in result.rows if not r.get("error")]
+                    lat = result.summary.get("latency_ms") or {}
+                    measured = {"checkpoint": str(ck), "episodes": args.episodes, "seed": args.seed,
+                                "failed": len(result.rows) - len(ok), "scores": [score_of(r) for r in ok],
+                                "iterations": [float(i) for r in ok for i in r.get("_iterations", [])],
+                                "latency_p50_ms": lat.get("p50", ""), "latency_p99_ms": lat.get("p99", "")}
+                    tmp = done[point].with_suffix(".tmp")
+                    tmp.write_text(json.dumps(measured))
+                    tmp.replace(done[point])
+                    print(f"{ck} {point:>8}: score {np.mean(measured['scores']):8.2f}  iterations "
+                          f"{np.mean(measured['iterations']) if measured['iterations'] else 0.0:6.1f}"
+                          f"  failed {measured['failed']}", flush=True)
+        for point, budget, _ in points:
+            measured = json.loads(done[point].read_text())
+            if (measured["checkpoint"], measured["episodes"], measured["seed"]) != (str(ck), args.episodes, args.seed):
+                raise SystemExit(f"{done[point]} was measured with other arguments: remove it or choose another --out")
+            ep_scores, its = measured["scores"], measured["iterations"]
+            scores.setdefault(point, []).extend(ep_scores)
+            iterations.setdefault(point, []).extend(its)
+            rows.append({"checkpoint": str(ck), "point": point, "budget_ms": budget, "episodes": len(ep_scores),
+                         "failed": measured["failed"], "score_mean": float(np.mean(ep_scores)),
+                         "iterations_mean": float(np.mean(its)) if its else 0.0,
+                         "latency_p50_ms": measured["latency_p50_ms"], "latency_p99_ms": measured["latency_p99_ms"]})
+    budgets = sorted(budgets)
 
     with open(args.out / "frontier.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
