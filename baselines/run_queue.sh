@@ -5,6 +5,7 @@
 #   (--cpu-seconds: equal compute that does not depend on the other jobs; lmap's manifest records cpu_seconds)
 #   e.g. bash baselines/run_queue.sh hopper-mod-medium "bc:0:20000 iql:0:30000 cql:0:10000"
 #        bash baselines/run_queue.sh currency-random "iql:0:1350s cql:0:1350s"   (runs go to .../iql-s0-1350s)
+# Two queues may share items (one per core): a run another queue holds (flock on RUN/.lock) is skipped.
 set -euo pipefail
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 ds=$1; shift
@@ -24,6 +25,12 @@ for item in $1; do
   run=runs/baselines/$ds/$name
   pol=baselines/policies/$ds
   mkdir -p "$run" "$pol"
+  exec 9>"$run/.lock"
+  if ! flock -n 9; then
+    echo "$(date -u +%T) skip $ds $name: another queue holds it"
+    exec 9>&-
+    continue
+  fi
   if [ ! -f "$run/train.json" ]; then
     echo "$(date -u +%T) train $ds $name steps=$steps"
     .venv-baselines/bin/python baselines/train_d3rlpy.py --algo "$algo" --data "data/$ds.hdf5" --seed "$seed" \
@@ -38,5 +45,6 @@ for item in $1; do
     > "runs/baselines/eval/$ds-$name.txt" 2>&1 || true
   mv "runs/baselines/eval/$ds-$name.txt" "runs/baselines/eval/$ds/$name.txt"
   cat "runs/baselines/eval/$ds/$name.txt"
+  exec 9>&-
 done
 echo "$(date -u +%T) queue done"
