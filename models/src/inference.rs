@@ -409,12 +409,34 @@ impl Inference {
         Ok(Self::expand(&probs, self.codebook_size(), &inverse, n))
     }
 
-    /// Decodes (s, z) or (s, z, z') rows.
+    /// Decodes (s, z) or (s, z, z') rows, with the VQ-VAE's own decoder only (`r0_spread` empty).
     pub fn decode(
         &self,
         states: &[f32],
         codes: &[u32],
         outcomes: Option<&[u32]>,
+    ) -> Result<DecodedBatch, ModelError> {
+        self.decode_rows(states, codes, outcomes, false)
+    }
+
+    /// As [`InferenceModel::decode`], and `r0_spread`: the spread of R̂0 over the decoder
+    /// ensemble (empty for a model without one). Costs one token-0 pass per extra head and
+    /// distinct (s, z), so only the ensemble support measure asks for it.
+    pub fn decode_with_spread(
+        &self,
+        states: &[f32],
+        codes: &[u32],
+        outcomes: Option<&[u32]>,
+    ) -> Result<DecodedBatch, ModelError> {
+        self.decode_rows(states, codes, outcomes, true)
+    }
+
+    fn decode_rows(
+        &self,
+        states: &[f32],
+        codes: &[u32],
+        outcomes: Option<&[u32]>,
+        spread: bool,
     ) -> Result<DecodedBatch, ModelError> {
         let n = self.check_states(states)?;
         self.check_codes("codes", codes, n)?;
@@ -492,7 +514,7 @@ impl Inference {
             macro0: norm.denormalize_actions(&column(&token0, 1 + o, m)),
             ..Default::default()
         };
-        if !self.packed.heads.is_empty() {
+        if spread && !self.packed.heads.is_empty() {
             // Token 0 of every head, once per distinct (s, z): the spread of R̂0 over the heads.
             let (rows, inverse, real) = self.rows(states, &[codes]);
             let per_head: Vec<Vec<f32>> = self

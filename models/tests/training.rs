@@ -732,7 +732,19 @@ fn a_decoder_ensemble_shares_the_codebook_resumes_head_by_head_and_serves_its_sp
         .collect();
     let model = lmap_models::InferenceModel::new(ckpt);
     assert_eq!(model.decoder_heads(), 3);
-    let d = model.decode(&states, &codes, None).unwrap();
+    // Only when asked: a plain decode runs the VQ-VAE's own decoder alone, the spread every head.
+    let tokens = || model.counters().decoder_tokens;
+    let t0 = tokens();
+    let plain = model.decode(&states, &codes, None).unwrap();
+    let t1 = tokens();
+    let d = model.decode_with_spread(&states, &codes, None).unwrap();
+    assert!(plain.r0_spread.is_empty());
+    assert_eq!(plain.r0, d.r0);
+    assert_eq!(
+        tokens() - t1,
+        3 * (t1 - t0),
+        "the spread runs each of the 3 decoders once"
+    );
     assert_eq!(d.r0_spread.len(), 6);
     for i in 0..6 {
         let mean = per.iter().map(|v| v[i]).sum::<f64>() / 3.0;

@@ -67,11 +67,15 @@ impl Evaluator for ModelEvaluator {
                 states,
                 codes,
                 outcomes,
-            } => self
-                .model
-                .decode(states, codes, outcomes.as_deref())
-                .map(ModelResponse::Decoded)
-                .map_err(err),
+                with_spread,
+            } => if *with_spread {
+                self.model
+                    .decode_with_spread(states, codes, outcomes.as_deref())
+            } else {
+                self.model.decode(states, codes, outcomes.as_deref())
+            }
+            .map(ModelResponse::Decoded)
+            .map_err(err),
         }
     }
 }

@@ -202,6 +202,11 @@ pub fn parse_sets(
 }
 
 impl PlannerConfig {
+    /// Whether the values read the decoder ensemble's spread (an expansion's decode asks for it).
+    pub fn uses_spread(&self) -> bool {
+        self.support_penalty > 0.0 && self.support_measure == SupportMeasure::Ensemble
+    }
+
     /// γ^L: the discount of one macro action of `macro_len` steps (outcome returns and every
     /// backup level use it).
     pub fn macro_discount(&self, macro_len: usize) -> f64 {

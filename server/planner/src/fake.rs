@@ -83,14 +83,19 @@ impl<W: FakeWorld> Evaluator for WorldEvaluator<W> {
                     .collect(),
             ),
             ModelRequest::Decode {
-                codes, outcomes, ..
+                codes,
+                outcomes,
+                with_spread,
+                ..
             } => {
                 let mut b = DecodedBatch::default();
                 for i in 0..n {
                     let zp = outcomes.as_ref().map(|v| v[i]);
                     let d = self.world.decode(row(i), codes[i], zp);
                     b.r0.push(d.r0);
-                    b.r0_spread.extend(self.world.r0_spread(row(i), codes[i]));
+                    if *with_spread {
+                        b.r0_spread.extend(self.world.r0_spread(row(i), codes[i]));
+                    }
                     b.s0.extend_from_slice(&d.s0);
                     b.macro0.extend_from_slice(&d.macro0);
                     if zp.is_some() {

@@ -80,6 +80,9 @@ pub enum ModelRequest {
         /// Some([n]) outcome codes for two tokens, or None to decode token 0 only (the final
         /// decision decode, the no-search ablation).
         outcomes: Option<Vec<u32>>,
+        /// Whether the answer should carry `r0_spread` (the ensemble support measure): a model
+        /// with a decoder ensemble runs its extra heads only when asked.
+        with_spread: bool,
     },
 }
 
@@ -168,16 +171,21 @@ impl ModelRequest {
                 codes: codes[range].to_vec(),
             },
             ModelRequest::Decode {
-                codes, outcomes, ..
+                codes,
+                outcomes,
+                with_spread,
+                ..
             } => ModelRequest::Decode {
                 states: s.to_vec(),
                 codes: codes[range.clone()].to_vec(),
                 outcomes: outcomes.as_ref().map(|o| o[range].to_vec()),
+                with_spread: *with_spread,
             },
         }
     }
 
     /// Concatenates requests of one kind, in order, into one request (rows of `parts[0]` first).
+    /// A decode asks for the spread of every row when any part asks for it.
     pub fn concat(parts: &[ModelRequest]) -> Result<ModelRequest, PlannerError> {
         let first = parts
             .first()
@@ -192,6 +200,7 @@ impl ModelRequest {
         let mut states = Vec::new();
         let mut codes = Vec::new();
         let mut outcomes = Vec::new();
+        let mut spread = false;
         for p in parts {
             states.extend_from_slice(p.states());
             match p {
@@ -200,8 +209,10 @@ impl ModelRequest {
                 ModelRequest::Decode {
                     codes: c,
                     outcomes: o,
+                    with_spread,
                     ..
                 } => {
+                    spread |= *with_spread;
                     codes.extend_from_slice(c);
                     if let Some(o) = o {
                         outcomes.extend_from_slice(o);
@@ -216,11 +227,13 @@ impl ModelRequest {
                 states,
                 codes,
                 outcomes: None,
+                with_spread: spread,
             },
             RequestKind::DecodeTwo => ModelRequest::Decode {
                 states,
                 codes,
                 outcomes: Some(outcomes),
+                with_spread: spread,
             },
         })
     }
@@ -252,7 +265,8 @@ pub struct DecodedBatch {
     /// [n] predicted terminal probability of token 1 (empty when outcomes is None).
     pub p_term: Vec<f32>,
     /// [n] spread (standard deviation) of R̂0(s, z) over the model's decoder ensemble: how much
-    /// the heads disagree on the return of (s, z). Empty for a model without an ensemble.
+    /// the heads disagree on the return of (s, z). Empty for a model without an ensemble and
+    /// for a request without `with_spread`.
     pub r0_spread: Vec<f32>,
 }
 

@@ -3,7 +3,10 @@
 //! answer.
 
 use lmap_planner::fake::{FakeDecode, FakeWorld, WorldEvaluator};
-use lmap_planner::{decide, EpisodeSearch, ManualClock, ModelSpec, PlannerConfig, SupportMeasure};
+use lmap_planner::{
+    decide, EpisodeSearch, EvalError, Evaluator, ManualClock, ModelRequest, ModelResponse,
+    ModelSpec, PlannerConfig, SupportMeasure,
+};
 
 const SPEC: ModelSpec = ModelSpec {
     obs_dim: 1,
@@ -86,6 +89,18 @@ fn first_action_in(
     support_penalty: f32,
     support_measure: SupportMeasure,
 ) -> Result<(f32, f32), lmap_planner::PlannerError> {
+    first_action_with(
+        &mut WorldEvaluator::new(world),
+        support_penalty,
+        support_measure,
+    )
+}
+
+fn first_action_with(
+    ev: &mut impl Evaluator,
+    support_penalty: f32,
+    support_measure: SupportMeasure,
+) -> Result<(f32, f32), lmap_planner::PlannerError> {
     let config = PlannerConfig {
         root_candidates: 2,
         root_keep_ratio: 1.0,
@@ -98,9 +113,8 @@ fn first_action_in(
         support_measure,
         ..PlannerConfig::default()
     };
-    let mut ev = WorldEvaluator::new(world);
     let mut s = EpisodeSearch::with_clock(SPEC, config, 0, Box::new(ManualClock::new())).unwrap();
-    let d = decide(&mut ev, &mut s, &[0.0], None, None, 0)?;
+    let d = decide(ev, &mut s, &[0.0], None, None, 0)?;
     Ok((d.action[0], d.expected_return))
 }
 
@@ -138,6 +152,50 @@ fn the_ensemble_measure_keeps_the_search_where_the_decoders_agree() {
     let (action, q) = first_action_in(world(), 1.0, SupportMeasure::Ensemble).unwrap();
     assert_eq!(action, 0.0, "code 0 stays where the decoders agree");
     assert!(q < 0.5, "{q}");
+}
+
+/// Records, for every decode, whether it asked for the ensemble's spread.
+struct SpreadAsked<W> {
+    inner: WorldEvaluator<W>,
+    asked: Vec<bool>,
+}
+
+impl<W: FakeWorld> Evaluator for SpreadAsked<W> {
+    fn spec(&self) -> ModelSpec {
+        self.inner.spec()
+    }
+    fn evaluate(&mut self, request: &ModelRequest) -> Result<ModelResponse, EvalError> {
+        if let ModelRequest::Decode { with_spread, .. } = request {
+            self.asked.push(*with_spread);
+        }
+        self.inner.evaluate(request)
+    }
+}
+
+#[test]
+fn only_a_search_that_reads_the_spread_asks_the_extra_heads_for_it() {
+    for (penalty, measure, wanted) in [
+        (1.0, SupportMeasure::Ensemble, true),
+        (0.0, SupportMeasure::Ensemble, false),
+        (1.0, SupportMeasure::Prior, false),
+    ] {
+        let mut ev = SpreadAsked {
+            inner: WorldEvaluator::new(UntrainedRegionWithEnsemble),
+            asked: Vec::new(),
+        };
+        first_action_with(&mut ev, penalty, measure).unwrap();
+        let asked = ev.asked.iter().filter(|&&a| a).count();
+        if wanted {
+            assert!(asked > 0, "β = {penalty}, {measure:?}: no decode asked");
+        } else {
+            assert_eq!(
+                asked,
+                0,
+                "β = {penalty}, {measure:?}: {} decodes",
+                ev.asked.len()
+            );
+        }
+    }
 }
 
 #[test]

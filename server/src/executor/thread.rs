@@ -165,11 +165,13 @@ fn warmup(
                 states: states.clone(),
                 codes: codes.clone(),
                 outcomes: None,
+                with_spread: false,
             },
             ModelRequest::Decode {
                 states,
                 codes: codes.clone(),
                 outcomes: Some(codes),
+                with_spread: false,
             },
         ];
         let t = clock.now();

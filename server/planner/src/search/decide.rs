@@ -69,6 +69,7 @@ impl Walk<'_> {
                     states: self.ctx.obs.clone(),
                     codes: vec![self.tables.e_code[entry as usize]],
                     outcomes: None,
+                    with_spread: false,
                 },
             ));
         }

@@ -124,7 +124,8 @@ impl ExpansionBatch {
     }
 
     /// The model call the batch waits for.
-    pub(super) fn request(&self, st: &StateStore, n_out: usize) -> ModelRequest {
+    /// `with_spread`: the config's [`PlannerConfig::uses_spread`].
+    pub(super) fn request(&self, st: &StateStore, n_out: usize, with_spread: bool) -> ModelRequest {
         match self.stage {
             BatchStage::Codes => ModelRequest::CodeProbs {
                 states: gather(st, self.states.iter().copied()),
@@ -146,6 +147,7 @@ impl ExpansionBatch {
                     .flat_map(|&z| std::iter::repeat_n(z, n_out))
                     .collect(),
                 outcomes: Some(self.outcomes.clone()),
+                with_spread,
             },
         }
     }
@@ -193,7 +195,7 @@ impl ExpansionBatch {
             BatchStage::Decode => {
                 let n = self.codes.len() * n_out;
                 let d = expect_decoded(resp, spec, n, true, "decode")?;
-                if w.config.support_measure == SupportMeasure::Ensemble && d.r0_spread.is_empty() {
+                if w.config.uses_spread() && d.r0_spread.is_empty() {
                     return Err(PlannerError::Response(
                         "decode: support_measure = ensemble, but the model returned no ensemble \
                          spread (it has no decoder ensemble: lmap-train ensemble)"
@@ -204,7 +206,7 @@ impl ExpansionBatch {
                 return Ok(None);
             }
         }
-        Ok(Some(self.request(states, n_out)))
+        Ok(Some(self.request(states, n_out, w.config.uses_spread())))
     }
 
     /// One table per state from the decoded rows, its kept codes the top ones by q (with
@@ -241,8 +243,9 @@ impl ExpansionBatch {
                     }
                     // Sampled codes have mass: the log is finite.
                     SupportMeasure::Prior => -self.priors[r].max(f32::MIN_POSITIVE).ln(),
-                    // Present: checked when the decode came back.
-                    SupportMeasure::Ensemble => d.r0_spread[base],
+                    // Present whenever the penalty reads it (checked when the decode came
+                    // back); not asked for at β = 0, where it weighs nothing.
+                    SupportMeasure::Ensemble => d.r0_spread.get(base).copied().unwrap_or(0.0),
                 };
                 entries.push(NewEntry {
                     code: self.codes[r],
@@ -379,7 +382,7 @@ impl Walk<'_> {
                 return Ok(self.start_search(levels));
             }
             let started = self.clock.now();
-            let req = batch.request(self.states, n_out);
+            let req = batch.request(self.states, n_out, self.config.uses_spread());
             return Ok(Flow::Wait(
                 Await::Level(LevelBatch {
                     level: at,

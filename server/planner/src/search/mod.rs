@@ -528,6 +528,7 @@ impl EpisodeSearch {
                         states: ctx.obs.clone(),
                         codes: vec![z],
                         outcomes: None,
+                        with_spread: false,
                     },
                 )
             }

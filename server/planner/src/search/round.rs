@@ -196,6 +196,7 @@ impl Walk<'_> {
                 states,
                 codes,
                 outcomes: Some(sampled),
+                with_spread: false,
             },
         ))
     }
@@ -259,7 +260,11 @@ impl Walk<'_> {
         }
         self.ctx.stats.online_expansions += states.len() as u32;
         let batch = ExpansionBatch::new(states, self.config.online_codes(), None);
-        let req = batch.request(self.states, self.config.outcome_samples as usize);
+        let req = batch.request(
+            self.states,
+            self.config.outcome_samples as usize,
+            self.config.uses_spread(),
+        );
         Ok(Flow::Wait(Await::Expand(leaves, batch), req))
     }
 
