@@ -111,6 +111,18 @@ impl Tree {
         self.decisions.len() + self.chances.len()
     }
 
+    /// Clears every in-flight mark (a leaf awaiting its expansion, a chance node awaiting its
+    /// widening): between decisions no job is in flight, and a mark left set would make the
+    /// next decision's descents collide with a job that never comes back.
+    pub(crate) fn clear_pending(&mut self) {
+        for d in &mut self.decisions {
+            d.pending = false;
+        }
+        for c in &mut self.chances {
+            c.pending_widen = false;
+        }
+    }
+
     fn new_decision(&mut self, state: StateId, depth: u32, parent: u32) -> u32 {
         self.decisions.push(DecisionNode {
             state,

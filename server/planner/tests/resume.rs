@@ -52,6 +52,26 @@ fn the_same_observation_resumes_the_aborted_tree() {
 }
 
 #[test]
+fn a_decision_aborted_in_the_middle_of_a_round_resumes_with_a_whole_search() {
+    // Aborted at every point of its pre-construction and of its first leaf rounds: the resumed
+    // decision runs its own 100 iterations. (A leaf left marked as awaiting its expansion made
+    // every descent collide with it, and the decision answered at once with none.)
+    for polls in 1..40 {
+        let mut ev = WorldEvaluator::new(RandomWorld::new(spec(), 9));
+        let obs = [0.25, -0.5];
+        let mut search = aborted_search(&mut ev, &obs, polls);
+        search.begin_decision(&obs, None, Some(100), 1).unwrap();
+        let d = plan(&mut ev, &mut search).unwrap();
+        assert!(d.stats.resumed, "aborted after {polls} polls");
+        assert_eq!(
+            d.stats.iterations, 100,
+            "aborted after {polls} polls: {:?}",
+            d.stats
+        );
+    }
+}
+
+#[test]
 fn another_observation_starts_cold() {
     let mut ev = WorldEvaluator::new(RandomWorld::new(spec(), 9));
     let mut search = aborted_search(&mut ev, &[0.25, -0.5], 12);

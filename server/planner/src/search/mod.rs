@@ -553,7 +553,7 @@ impl EpisodeSearch {
 }
 
 /// The tree of a decision that stops at `stage`, with the virtual loss of the selections still
-/// in flight undone.
+/// in flight undone and their in-flight marks cleared.
 fn unwind(mut tree: Tree, stage: &Stage<Step, Await>) -> Tree {
     match stage {
         Stage::Wait(Await::WidenOutcomes(r, _) | Await::WidenDecode(r, _), _) => {
@@ -564,6 +564,7 @@ fn unwind(mut tree: Tree, stage: &Stage<Step, Await>) -> Tree {
         }
         _ => {}
     }
+    tree.clear_pending();
     tree
 }
 
