@@ -264,6 +264,22 @@ async fn invalid_requests_name_their_field_and_disturb_nothing() {
             }),
             "overrides.compat",
         ),
+        (
+            ov(proto::PlannerSettings {
+                value_backup: Some("rewards".into()),
+                ..Default::default()
+            }),
+            "overrides.value_backup",
+        ),
+        // The official planner backs up leaf returns only.
+        (
+            ov(proto::PlannerSettings {
+                compat: Some("official".into()),
+                value_backup: Some("path_rewards".into()),
+                ..Default::default()
+            }),
+            "overrides.value_backup",
+        ),
         // A valid measure that this model (no decoder ensemble) cannot give.
         (
             ov(proto::PlannerSettings {

@@ -45,7 +45,7 @@ class ModelInfo(_message.Message):
     def __init__(self, env_id: _Optional[str] = ..., obs_dim: _Optional[int] = ..., act_dim: _Optional[int] = ..., macro_len: _Optional[int] = ..., codebook_size: _Optional[int] = ..., model_digest: _Optional[str] = ..., model_name: _Optional[str] = ..., planner_defaults: _Optional[_Union[PlannerSettings, _Mapping]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., server_version: _Optional[str] = ..., precision: _Optional[str] = ..., precision_reason: _Optional[str] = ..., model_version: _Optional[str] = ..., models: _Optional[_Iterable[_Union[ModelInfo, _Mapping]]] = ...) -> None: ...
 
 class PlannerSettings(_message.Message):
-    __slots__ = ("root_candidates", "root_keep_ratio", "outcome_samples", "codes_per_state", "keep_ratio", "depth", "iterations", "exploration", "widening_alpha", "widening_epsilon", "leaf_parallelism", "selection", "compat", "widening", "parallel_expansion", "no_search", "tree_discount", "reroot_tolerance", "support_penalty", "support_measure")
+    __slots__ = ("root_candidates", "root_keep_ratio", "outcome_samples", "codes_per_state", "keep_ratio", "depth", "iterations", "exploration", "widening_alpha", "widening_epsilon", "leaf_parallelism", "selection", "compat", "widening", "parallel_expansion", "no_search", "tree_discount", "reroot_tolerance", "support_penalty", "support_measure", "value_backup")
     ROOT_CANDIDATES_FIELD_NUMBER: _ClassVar[int]
     ROOT_KEEP_RATIO_FIELD_NUMBER: _ClassVar[int]
     OUTCOME_SAMPLES_FIELD_NUMBER: _ClassVar[int]
@@ -66,6 +66,7 @@ class PlannerSettings(_message.Message):
     REROOT_TOLERANCE_FIELD_NUMBER: _ClassVar[int]
     SUPPORT_PENALTY_FIELD_NUMBER: _ClassVar[int]
     SUPPORT_MEASURE_FIELD_NUMBER: _ClassVar[int]
+    VALUE_BACKUP_FIELD_NUMBER: _ClassVar[int]
     root_candidates: int
     root_keep_ratio: float
     outcome_samples: int
@@ -86,7 +87,8 @@ class PlannerSettings(_message.Message):
     reroot_tolerance: float
     support_penalty: float
     support_measure: str
-    def __init__(self, root_candidates: _Optional[int] = ..., root_keep_ratio: _Optional[float] = ..., outcome_samples: _Optional[int] = ..., codes_per_state: _Optional[int] = ..., keep_ratio: _Optional[float] = ..., depth: _Optional[int] = ..., iterations: _Optional[int] = ..., exploration: _Optional[float] = ..., widening_alpha: _Optional[float] = ..., widening_epsilon: _Optional[float] = ..., leaf_parallelism: _Optional[int] = ..., selection: _Optional[str] = ..., compat: _Optional[str] = ..., widening: _Optional[bool] = ..., parallel_expansion: _Optional[bool] = ..., no_search: _Optional[bool] = ..., tree_discount: _Optional[float] = ..., reroot_tolerance: _Optional[float] = ..., support_penalty: _Optional[float] = ..., support_measure: _Optional[str] = ...) -> None: ...
+    value_backup: str
+    def __init__(self, root_candidates: _Optional[int] = ..., root_keep_ratio: _Optional[float] = ..., outcome_samples: _Optional[int] = ..., codes_per_state: _Optional[int] = ..., keep_ratio: _Optional[float] = ..., depth: _Optional[int] = ..., iterations: _Optional[int] = ..., exploration: _Optional[float] = ..., widening_alpha: _Optional[float] = ..., widening_epsilon: _Optional[float] = ..., leaf_parallelism: _Optional[int] = ..., selection: _Optional[str] = ..., compat: _Optional[str] = ..., widening: _Optional[bool] = ..., parallel_expansion: _Optional[bool] = ..., no_search: _Optional[bool] = ..., tree_discount: _Optional[float] = ..., reroot_tolerance: _Optional[float] = ..., support_penalty: _Optional[float] = ..., support_measure: _Optional[str] = ..., value_backup: _Optional[str] = ...) -> None: ...
 
 class Limits(_message.Message):
     __slots__ = ("min_budget_ms", "max_budget_ms", "default_budget_ms", "max_iterations", "max_depth", "max_root_candidates", "max_sessions", "max_tree_nodes", "max_episode_id_len", "max_message_bytes", "session_idle_ttl_s", "max_metadata_bytes")

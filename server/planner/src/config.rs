@@ -67,6 +67,24 @@ pub enum SupportMeasure {
     Ensemble,
 }
 
+/// How a path's value is backed up the tree (the returns are the decoder's normalized discounted
+/// returns-to-go, which include every reward from their token on).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ValueBackup {
+    /// The official code's: a code's first value is `(R̂0 + γ^L·Σ_j R̂1_j) / (N + 1)` and a leaf's
+    /// return-to-go is backed up alone, discounted by γ^{L·j}. What a path earns before its leaf
+    /// counts nowhere, so of two paths the one that earns later looks better.
+    #[default]
+    LeafReturns,
+    /// A code's first value is its return-to-go R̂0(s, z); a backup through it adds what the path
+    /// below does better than the data's continuation: `Q(s, z) ← R̂0 − β·support
+    /// + γ^L·(1 − p_term)·(G − R̂1)`, with G the value backed up from below and R̂1, p_term the
+    /// decoder's for the outcome the path took. So each macro on the path counts its predicted
+    /// rewards, `R̂0 − γ^L·R̂1`, and nothing is counted past a predicted terminal.
+    PathRewards,
+}
+
 /// All planner options. Defaults are the paper's locomotion settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -128,6 +146,8 @@ pub struct PlannerConfig {
     pub support_penalty: f32,
     /// What measures the distance from the data for `support_penalty`.
     pub support_measure: SupportMeasure,
+    /// How a path's value is backed up (`compat = official` needs `leaf_returns`).
+    pub value_backup: ValueBackup,
 }
 
 impl Default for PlannerConfig {
@@ -157,6 +177,7 @@ impl Default for PlannerConfig {
             reroot_tolerance: 0.05,
             support_penalty: 0.0,
             support_measure: SupportMeasure::Reconstruction,
+            value_backup: ValueBackup::LeafReturns,
         }
     }
 }
@@ -328,6 +349,12 @@ impl PlannerConfig {
                 return Err(bad(
                     "tree_discount",
                     "compat = official fixes the tree discount at 0.99",
+                ));
+            }
+            if self.value_backup != ValueBackup::LeafReturns {
+                return Err(bad(
+                    "value_backup",
+                    "compat = official backs up the leaf returns (leaf_returns)",
                 ));
             }
         }

@@ -48,7 +48,7 @@ mod tree;
 pub use clock::{Clock, ManualClock, SystemClock};
 pub use config::{
     parse_sets, Compat, OverlayError, PlannerConfig, PlannerMode, Selection, SupportMeasure,
-    OFFICIAL_EXPLORATION, OFFICIAL_TREE_DISCOUNT,
+    ValueBackup, OFFICIAL_EXPLORATION, OFFICIAL_TREE_DISCOUNT,
 };
 pub use error::PlannerError;
 pub use model::{

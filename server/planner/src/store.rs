@@ -5,6 +5,8 @@
 
 use std::collections::HashMap;
 
+use crate::config::ValueBackup;
+
 /// Index of a state in a [`StateStore`].
 pub(crate) type StateId = u32;
 /// Index of a table in a [`TableStore`].
@@ -93,13 +95,41 @@ pub(crate) struct TableStore {
     pub(crate) o_r1: Vec<f32>,
     /// Predicted next state ŝ1.
     pub(crate) o_next: Vec<StateId>,
-    /// Predicted terminal probability of token 1 (stored, not used by the search).
+    /// Predicted terminal probability of token 1 (`value_backup = path_rewards` reads it).
     pub(crate) o_pterm: Vec<f32>,
     // ---- kept lists, concatenated
     /// Entry ids, best q first.
     pub(crate) kept: Vec<EntryId>,
     /// state id → table id (NONE when not cached); grows with the state store.
     by_state: Vec<TableId>,
+}
+
+/// A code's value when it is created, from its decoded returns: `(R̂0 + g·Σ_j R̂1_j) / (N + 1)`
+/// under `leaf_returns` (the official short backup), R̂0 under `path_rewards` (its own
+/// return-to-go: the outcomes' returns come in only through the backups); less `penalty`, β times
+/// its distance from the data.
+pub(crate) fn first_value(
+    backup: ValueBackup,
+    r0: f64,
+    sum_r1: f64,
+    n_out: usize,
+    g: f64,
+    penalty: f64,
+) -> f64 {
+    let q = match backup {
+        ValueBackup::LeafReturns => (r0 + g * sum_r1) / (n_out as f64 + 1.0),
+        ValueBackup::PathRewards => r0,
+    };
+    q - penalty
+}
+
+/// β times a distance from the data, 0 at β = 0 whatever the distance.
+pub(crate) fn support_cost(penalty: f64, support: f32) -> f64 {
+    if penalty > 0.0 {
+        penalty * support as f64
+    } else {
+        0.0
+    }
 }
 
 /// One code decoded at a state, before it is stored.
@@ -206,15 +236,30 @@ impl TableStore {
         self.o_r1[self.outcomes(e)].iter().map(|&r| r as f64).sum()
     }
 
-    /// The short-backup value `(R̂0 + g·Σ_j R̂1) / (N + 1)` with outcome discount `g`, less
-    /// `penalty` (β) times the entry's distance from the data.
-    pub(crate) fn q(&self, e: EntryId, g: f64, penalty: f64) -> f64 {
-        let q = (self.e_r0[e as usize] as f64 + g * self.sum_r1(e)) / (self.n_out as f64 + 1.0);
-        if penalty > 0.0 {
-            q - penalty * self.e_support[e as usize] as f64
-        } else {
-            q
+    /// The first value of entry `e` ([`first_value`]) with outcome discount `g`.
+    pub(crate) fn q(&self, e: EntryId, g: f64, penalty: f64, backup: ValueBackup) -> f64 {
+        first_value(
+            backup,
+            self.e_r0[e as usize] as f64,
+            self.sum_r1(e),
+            self.n_out,
+            g,
+            support_cost(penalty, self.e_support[e as usize]),
+        )
+    }
+
+    /// The mean R̂1 and p_term of the cached outcomes of entry `e` that lead to `state`, as
+    /// (Σ R̂1, Σ p_term, count).
+    pub(crate) fn arrivals_at(&self, e: EntryId, state: StateId) -> (f64, f64, u32) {
+        let mut acc = (0.0, 0.0, 0);
+        for o in self.outcomes(e) {
+            if self.o_next[o] == state {
+                acc.0 += self.o_r1[o] as f64;
+                acc.1 += self.o_pterm[o] as f64;
+                acc.2 += 1;
+            }
         }
+        acc
     }
 
     /// Macro of entry `e`, [L·A].

@@ -7,6 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::config::ValueBackup;
 use super::store::{EntryId, StateId, StateStore, TableId, TableStore, NONE};
 
 #[derive(Debug, Clone)]
@@ -79,6 +80,9 @@ pub(crate) struct ChanceNode {
 #[derive(Debug, Clone)]
 pub(crate) struct ExtraOutcome {
     pub(crate) state: StateId,
+    /// The decoder's R̂1 and p_term for it (`value_backup = path_rewards` reads them).
+    pub(crate) r1: f32,
+    pub(crate) p_term: f32,
     pub(crate) next: u32,
 }
 
@@ -237,11 +241,24 @@ impl Tree {
         v
     }
 
-    /// Adds a widened outcome state to `c` (it becomes pickable); counts it in |C| if new.
-    pub(crate) fn add_outcome(&mut self, tables: &TableStore, c: u32, state: StateId) {
+    /// Adds a widened outcome state to `c` (it becomes pickable), with the decoder's R̂1 and
+    /// p_term for it; counts it in |C| if new.
+    pub(crate) fn add_outcome(
+        &mut self,
+        tables: &TableStore,
+        c: u32,
+        state: StateId,
+        r1: f32,
+        p_term: f32,
+    ) {
         let known = self.outcome_states(tables, c).contains(&state);
         let id = self.extras.len() as u32;
-        self.extras.push(ExtraOutcome { state, next: NONE });
+        self.extras.push(ExtraOutcome {
+            state,
+            r1,
+            p_term,
+            next: NONE,
+        });
         let ch = &mut self.chances[c as usize];
         if ch.extra_tail == NONE {
             ch.extra_head = id;
@@ -290,11 +307,25 @@ impl Tree {
     }
 
     /// Backs the leaf value `v` (weight `w`) up from `leaf` along `path` (chance nodes from the
-    /// root down): the j-th chance ancestor (j = 1 directly above the leaf) averages in
-    /// `disc^j · v` with weight `w`, where `disc = γ^L`, less the support penalties of the path
-    /// from it down (its own, and each one below discounted by its distance), so that a penalized
-    /// node's Q stays penalized and a path's penalties add up.
-    pub(crate) fn backup(&mut self, leaf: u32, path: &[u32], v: f64, w: f64, disc: f64) {
+    /// root down; `leaf` is a child of the last), by `backup` (`disc = γ^L`):
+    /// - `leaf_returns`: the j-th chance ancestor (j = 1 directly above the leaf) averages in
+    ///   `disc^j · v` with weight `w`, less the support penalties of the path from it down (its
+    ///   own, and each one below discounted by its distance), so that a penalized node's Q stays
+    ///   penalized and a path's penalties add up;
+    /// - `path_rewards`: each chance node averages in `G = R̂0 − penalty + disc·(1 − p_term)·(G'
+    ///   − R̂1)`, with G' the target of the node below (v below the last) and R̂1, p_term those of
+    ///   its outcomes that lead to the path's next state. Penalties add up the same way.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn backup(
+        &mut self,
+        tables: &TableStore,
+        leaf: u32,
+        path: &[u32],
+        v: f64,
+        w: f64,
+        disc: f64,
+        backup: ValueBackup,
+    ) {
         let node = &mut self.decisions[leaf as usize];
         node.visit_weight += w;
         node.leaf_weight += w;
@@ -302,11 +333,28 @@ impl Tree {
         let mut g = 1.0;
         // The discounted penalties of the path's chance nodes below the current one.
         let mut below = 0.0;
+        // path_rewards: the target of the node below, and the decision node under the current one.
+        let (mut target_below, mut under) = (v, leaf);
         for &c in path.iter().rev() {
             g *= disc;
+            let target = match backup {
+                ValueBackup::LeafReturns => {
+                    let ch = &self.chances[c as usize];
+                    let t = g * v - below - ch.penalty;
+                    below = disc * (below + ch.penalty);
+                    t
+                }
+                ValueBackup::PathRewards => {
+                    debug_assert_eq!(self.decisions[under as usize].parent, c);
+                    let (r1, p_term) =
+                        self.arrival(tables, c, self.decisions[under as usize].state);
+                    let ch = &self.chances[c as usize];
+                    let r0 = tables.e_r0[ch.entry as usize] as f64;
+                    r0 - ch.penalty + disc * (1.0 - p_term) * (target_below - r1)
+                }
+            };
+            (target_below, under) = (target, self.chances[c as usize].parent);
             let ch = &mut self.chances[c as usize];
-            let target = g * v - below - ch.penalty;
-            below = disc * (below + ch.penalty);
             ch.q = (ch.q * ch.n + target * w) / (ch.n + w);
             ch.n += w;
             let parent = ch.parent as usize;
@@ -316,6 +364,27 @@ impl Tree {
             let s = node.state;
             self.add_ns(s, w);
         }
+    }
+
+    /// The mean R̂1 and p_term of the outcomes of chance node `c` (cached and widened) that lead
+    /// to `state`; (0, 1) if none does (nothing is counted past it).
+    fn arrival(&self, tables: &TableStore, c: u32, state: StateId) -> (f64, f64) {
+        let ch = &self.chances[c as usize];
+        let (mut r1, mut p_term, mut n) = tables.arrivals_at(ch.entry, state);
+        let mut x = ch.extra_head;
+        while x != NONE {
+            let e = &self.extras[x as usize];
+            if e.state == state {
+                r1 += e.r1 as f64;
+                p_term += e.p_term as f64;
+                n += 1;
+            }
+            x = e.next;
+        }
+        if n == 0 {
+            return (0.0, 1.0);
+        }
+        (r1 / n as f64, (p_term / n as f64).clamp(0.0, 1.0))
     }
 
     /// Copies the subtree below decision node `from` into a new tree (depths shifted so that
@@ -375,22 +444,23 @@ impl Tree {
                 c.first_child = NONE;
                 c.extra_head = NONE;
                 c.extra_tail = NONE;
-                let extras: Vec<StateId> = {
+                let extras: Vec<ExtraOutcome> = {
                     let mut v = Vec::new();
                     let mut x = self.chances[oc].extra_head;
                     while x != NONE {
-                        v.push(self.extras[x as usize].state);
+                        v.push(self.extras[x as usize].clone());
                         x = self.extras[x as usize].next;
                     }
                     v
                 };
                 let new_c = t.chances.len() as u32;
                 t.chances.push(c);
-                for s in extras {
+                for e in extras {
                     let id = t.extras.len() as u32;
                     t.extras.push(ExtraOutcome {
-                        state: map_state(s),
+                        state: map_state(e.state),
                         next: NONE,
+                        ..e
                     });
                     let ch = &mut t.chances[new_c as usize];
                     if ch.extra_tail == NONE {

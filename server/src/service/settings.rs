@@ -3,7 +3,9 @@
 //! is checked and applied. [`settings_of`], [`apply_overrides`] and the mapping of planner
 //! config errors to request fields ([`wire_name`]) all read this one table.
 
-use lmap_planner::{Compat, ModelSpec, PlannerConfig, PlannerMode, Selection, SupportMeasure};
+use lmap_planner::{
+    Compat, ModelSpec, PlannerConfig, PlannerMode, Selection, SupportMeasure, ValueBackup,
+};
 
 use crate::config::{LimitsConfig, ServerConfig};
 use crate::error::ServeError;
@@ -119,7 +121,7 @@ macro_rules! choice {
 }
 
 /// Every `PlannerSettings` field, in proto order (overrides are checked in this order).
-pub static SETTINGS: [Setting; 20] = [
+pub static SETTINGS: [Setting; 21] = [
     count!(root_candidates => root_candidates, at most max_root_candidates),
     real!(root_keep_ratio => root_keep_ratio),
     count!(outcome_samples => outcome_samples, at most max_outcome_samples),
@@ -157,6 +159,10 @@ pub static SETTINGS: [Setting; 20] = [
         Prior = "prior",
         Reconstruction = "reconstruction",
         Ensemble = "ensemble",
+    }),
+    choice!(value_backup => value_backup: ValueBackup {
+        PathRewards = "path_rewards",
+        LeafReturns = "leaf_returns",
     }),
 ];
 
@@ -229,6 +235,7 @@ mod tests {
             reroot_tolerance,
             support_penalty,
             support_measure,
+            value_backup,
         } = settings_of(&PlannerConfig::default());
         let set = [
             root_candidates.is_some(),
@@ -251,6 +258,7 @@ mod tests {
             reroot_tolerance.is_some(),
             support_penalty.is_some(),
             support_measure.is_some(),
+            value_backup.is_some(),
         ];
         assert!(set.iter().all(|&s| s), "{set:?}");
         let mut names: Vec<&str> = SETTINGS.iter().map(|s| s.wire).collect();
@@ -274,6 +282,7 @@ mod tests {
             reroot_tolerance: 0.5,
             support_penalty: 2.5,
             support_measure: SupportMeasure::Prior,
+            value_backup: ValueBackup::PathRewards,
             ..PlannerConfig::default()
         };
         let back = apply_overrides(&PlannerConfig::default(), &settings_of(&c), &cfg, &spec());

@@ -15,7 +15,7 @@ use crate::config::{Compat, PlannerConfig, SupportMeasure};
 use crate::error::PlannerError;
 use crate::model::{DecodedBatch, ModelRequest, ModelResponse, ModelSpec};
 use crate::sampling;
-use crate::store::{NewEntry, StateId, StateStore, TableStore};
+use crate::store::{first_value, support_cost, NewEntry, StateId, StateStore, TableStore};
 
 /// One batched expansion of several states. Its stage says which model call it waits for.
 #[derive(Debug)]
@@ -262,12 +262,8 @@ impl ExpansionBatch {
                 .iter()
                 .map(|e| {
                     let s1: f64 = e.outcomes.iter().map(|x| x.1 as f64).sum();
-                    let q = (e.r0 as f64 + disc * s1) / (n_out as f64 + 1.0);
-                    if penalty > 0.0 {
-                        q - penalty * e.support as f64
-                    } else {
-                        q
-                    }
+                    let cost = support_cost(penalty, e.support);
+                    first_value(config.value_backup, e.r0 as f64, s1, n_out, disc, cost)
                 })
                 .collect();
             let mut order: Vec<usize> = (0..entries.len()).collect();

@@ -403,7 +403,7 @@ impl EpisodeSearch {
         self.tables
             .kept_of(table)
             .iter()
-            .map(|&e| (e, self.tables.q(e, disc, penalty)))
+            .map(|&e| (e, self.tables.q(e, disc, penalty, self.config.value_backup)))
             .max_by(|a, b| a.1.total_cmp(&b.1))
     }
 

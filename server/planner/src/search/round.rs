@@ -218,7 +218,8 @@ impl Walk<'_> {
             self.tree.chances[c as usize].pending_widen = false;
             self.tree.chances[c as usize].widenings += 1;
             if !official {
-                self.tree.add_outcome(self.tables, c, s);
+                self.tree
+                    .add_outcome(self.tables, c, s, d.r1[row], d.p_term[row]);
             }
             let child = self.tree.child_for(c, s);
             self.ctx.stats.widenings += 1;

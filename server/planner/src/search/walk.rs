@@ -94,7 +94,7 @@ impl Walk<'_> {
             .tables
             .kept_of(table)
             .iter()
-            .map(|&e| (e, self.tables.q(e, g, penalty)))
+            .map(|&e| (e, self.tables.q(e, g, penalty, self.config.value_backup)))
             .collect();
         let (cw, vw) = if official {
             (n1, n1 * children.len() as f64)
@@ -216,7 +216,15 @@ impl Walk<'_> {
         let n = &self.tree.decisions[leaf as usize];
         let (v, w) = (n.value, n.value_weight);
         let disc = self.disc();
-        self.tree.backup(leaf, path, v, w, disc);
+        self.tree.backup(
+            self.tables,
+            leaf,
+            path,
+            v,
+            w,
+            disc,
+            self.config.value_backup,
+        );
         self.ctx.completed += 1;
     }
 
