@@ -37,6 +37,15 @@ def test_a_models_planner_defaults_apply_to_its_episodes_and_bad_ones_are_refuse
         refused = planner_defaults(ck, bad)
         assert refused.returncode != 0 and key in refused.stderr, (bad, refused.stderr)
         assert (ck / "manifest.json").read_text() == manifest
+    # Printing the section, or setting what it already holds, does not rewrite the file (laid out by hand here,
+    # as the tool would not write it).
+    hand_laid = json.dumps(json.loads(manifest), indent=1)
+    (ck / "manifest.json").write_text(hand_laid)
+    for sets in ((), ("support_penalty=0.5",)):
+        shown = planner_defaults(ck, *sets)
+        assert shown.returncode == 0 and json.loads(shown.stdout)["support_penalty"] == 0.5, shown.stderr
+        assert (ck / "manifest.json").read_text() == hand_laid
+    (ck / "manifest.json").write_text(manifest)
 
     srv = Server(ck, tmp_path / "server.log", "--planner", "iterations=5")
     try:

@@ -53,10 +53,16 @@ pub struct TrainingRecord {
     /// that resumed it.
     pub wall_seconds: f64,
     /// CPU seconds of the same (every thread of the process; 0 in checkpoints from before it was
-    /// recorded). On a shared machine the wall-clock depends on the other jobs; this does not, so
-    /// it is the compute budget the equal-compute baselines get (`baselines/run_queue.sh`).
-    #[serde(default)]
+    /// recorded, and then left out when the manifest is written again, so that a rewrite does not
+    /// claim a measurement). On a shared machine the wall-clock depends on the other jobs; this
+    /// does not, so it is the compute budget the equal-compute baselines get
+    /// (`baselines/run_queue.sh`).
+    #[serde(default, skip_serializing_if = "not_recorded")]
     pub cpu_seconds: f64,
+}
+
+fn not_recorded(seconds: &f64) -> bool {
+    *seconds == 0.0
 }
 
 /// The whole trajectories held out from training (chosen by a seeded shuffle).

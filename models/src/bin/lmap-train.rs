@@ -602,6 +602,7 @@ fn main() -> Result<()> {
         Command::PlannerDefaults { ckpt, sets, clear } => {
             let mut m = lmap_models::checkpoint::read_manifest(&ckpt)
                 .with_context(|| format!("--ckpt {}", ckpt.display()))?;
+            let before = m.planner.clone();
             if clear {
                 m.planner.clear();
             }
@@ -613,7 +614,10 @@ fn main() -> Result<()> {
             let set = lmap_planner::parse_sets(&set)?;
             m.planner.extend(set);
             m.validate().context("the new planner defaults")?;
-            lmap_models::checkpoint::write_manifest(&ckpt, &m)?;
+            // Printing them (or setting what is there) leaves the file as it is.
+            if m.planner != before {
+                lmap_models::checkpoint::write_manifest(&ckpt, &m)?;
+            }
             println!("{}", serde_json::to_string_pretty(&m.planner)?);
         }
         Command::Inspect { dir } => {
