@@ -22,9 +22,10 @@ from pathlib import Path
 
 from demo import ROOT, free_port, stop, wait_ready
 
-# The official planner multiplies its out-of-distribution term by zero: its row has no support penalty even
-# where the model's manifest sets one.
-ROWS = {"defaults": {}, "official": {"compat": "official", "support_penalty": 0.0}, "nosearch": {"no_search": True}}
+# The official planner's row sets back what a model's manifest may change: it multiplies its out-of-distribution
+# term by zero (no support penalty), backs up leaf returns only, and searches 3 macros deep.
+OFFICIAL = {"compat": "official", "support_penalty": 0.0, "value_backup": "leaf_returns", "depth": 3}
+ROWS = {"defaults": {}, "official": OFFICIAL, "nosearch": {"no_search": True}}
 SERVER_BIN = ROOT / "target/release/lmap-server"
 
 
