@@ -3,8 +3,8 @@ training seeds (one checkpoint each), with the no-search ablation and a baseline
 a user reads to choose a budget.
 
     python scripts/frontier.py --name currency-random --checkpoint models/zoo/currency-random \\
-        --checkpoint runs/lmap/currency-random-s1 --checkpoint runs/lmap/currency-random-s2 \\
-        --baseline "IQL=127.1+-5.4" --out runs/frontier/currency-random
+        --checkpoint models/seeds/currency-random-s1 --checkpoint models/seeds/currency-random-s2 \\
+        --baseline "IQL=129.2+-6.0" --out runs/frontier/currency-random
 
 Each point: EPISODES episodes (env seeds SEED..) per checkpoint, the server's defaults (the model's manifest
 defaults included) at that budget, one env worker. Writes OUT/frontier.csv (one row per budget and per seed),
