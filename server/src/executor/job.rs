@@ -105,8 +105,9 @@ impl Held {
     }
 
     /// Puts the search back and answers with the decision (`now`: the planner thread's time).
-    /// `interrupted`: the search still had a model request in flight (its decision is aborted,
-    /// so that the tree can be resumed); `hard_cut`: by the hard deadline.
+    /// `interrupted`: the decision was answered with the search's best so far before it ended (its
+    /// tree is kept as answered: the next observation may re-root into it, a retry resumes it);
+    /// `hard_cut`: by the hard deadline.
     pub fn finish(
         &mut self,
         decision: Decision,
@@ -116,7 +117,7 @@ impl Held {
     ) -> Option<ActOutcome> {
         let mut job = self.job.take()?;
         if interrupted {
-            job.search.abort_decision();
+            job.search.keep_answered();
         }
         let started = self.started.unwrap_or(now);
         let decisions = job.slot.put_back(job.search, Some(job.execute_next));

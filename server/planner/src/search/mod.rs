@@ -191,7 +191,7 @@ impl EpisodeSearch {
         let tree = match warm {
             Some(Warm {
                 tree,
-                kept: Kept::Aborted,
+                kept: Kept::Aborted | Kept::Answered(_),
             }) if self.root_state_is(&tree, obs) => {
                 ctx.stats.resumed = true;
                 ctx.stats.reused_nodes = tree.nodes() as u32;
@@ -200,7 +200,7 @@ impl EpisodeSearch {
             }
             Some(Warm {
                 tree,
-                kept: Kept::Decided(c),
+                kept: Kept::Decided(c) | Kept::Answered(c),
             }) if self.config.warm_trees && executed_actions == self.spec.macro_len => {
                 self.try_reroot(&tree, c, obs, &mut ctx.stats)
             }
@@ -283,6 +283,22 @@ impl EpisodeSearch {
         });
         if self.warm.is_none() {
             self.discard();
+        }
+    }
+
+    /// Ends the decision in progress whose answer was taken from [`EpisodeSearch::best_so_far`]
+    /// (its deadline cut the search): the tree is kept as after [`EpisodeSearch::abort_decision`],
+    /// and when the answer was a root code, as that code's decision too, so that the observation
+    /// after its macro re-roots below it (a cut decision used to leave the next one cold) while a
+    /// retry at the same observation still resumes it.
+    pub fn keep_answered(&mut self) {
+        let chosen = match &self.phase {
+            Phase::Tree { tree, .. } => decide::best_root_child(tree),
+            _ => None,
+        };
+        self.abort_decision();
+        if let (Some(c), Some(warm)) = (chosen, self.warm.as_mut()) {
+            warm.kept = Kept::Answered(c);
         }
     }
 

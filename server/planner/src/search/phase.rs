@@ -99,6 +99,10 @@ pub(super) enum Kept {
     Decided(u32),
     /// An aborted decision built it: a decision at the same observation resumes it.
     Aborted,
+    /// A decision answered before its search ended (a deadline cut it) chose this root chance
+    /// node: the next one may re-root below it, as after [`Kept::Decided`], and a decision at the
+    /// same observation (a client's retry) resumes it, as after [`Kept::Aborted`].
+    Answered(u32),
 }
 
 /// The tree kept between decisions.
