@@ -22,6 +22,17 @@ fn config() -> PlannerConfig {
     }
 }
 
+/// Answers `polls` model requests of the decision in progress, which must not finish meanwhile.
+fn answer(ev: &mut WorldEvaluator<RandomWorld>, search: &mut EpisodeSearch, polls: usize) {
+    let mut resp = None;
+    for _ in 0..polls {
+        match search.poll(resp.take()).unwrap() {
+            Poll::NeedModel(req) => resp = Some(ev.evaluate(&req).unwrap()),
+            Poll::Done(_) => panic!("the decision finished after {polls} polls"),
+        }
+    }
+}
+
 /// Starts a decision and answers `polls` model requests, then aborts it.
 fn aborted_search(
     ev: &mut WorldEvaluator<RandomWorld>,
@@ -30,13 +41,7 @@ fn aborted_search(
 ) -> EpisodeSearch {
     let mut search = EpisodeSearch::new(spec(), config(), 3).unwrap();
     search.begin_decision(obs, None, Some(100), 1).unwrap();
-    let mut resp = None;
-    for _ in 0..polls {
-        match search.poll(resp.take()).unwrap() {
-            Poll::NeedModel(req) => resp = Some(ev.evaluate(&req).unwrap()),
-            Poll::Done(_) => panic!("the decision finished before it was aborted"),
-        }
-    }
+    answer(ev, &mut search, polls);
     search.abort_decision();
     search
 }
@@ -96,13 +101,7 @@ fn cut_search(
     let mut ev = WorldEvaluator::new(RandomWorld::new(spec(), 9));
     let mut search = EpisodeSearch::new(spec(), config(), 3).unwrap();
     search.begin_decision(obs, None, Some(100), 1).unwrap();
-    let mut resp = None;
-    for _ in 0..polls {
-        match search.poll(resp.take()).unwrap() {
-            Poll::NeedModel(req) => resp = Some(ev.evaluate(&req).unwrap()),
-            Poll::Done(_) => panic!("the decision finished before it was cut"),
-        }
-    }
+    answer(&mut ev, &mut search, polls);
     let answer = search.best_so_far()?;
     let snapshot = search.snapshot()?;
     let chosen = snapshot
