@@ -2,7 +2,8 @@
 
 use lmap_planner::fake::{RandomWorld, WorldEvaluator};
 use lmap_planner::{
-    plan, Compat, DecisionSnapshot, EpisodeSearch, ManualClock, ModelSpec, PlannerConfig, Selection,
+    plan, Compat, DecisionSnapshot, EpisodeSearch, ManualClock, ModelSpec, PlannerConfig,
+    Selection, ValueBackup,
 };
 use proptest::prelude::*;
 
@@ -42,7 +43,7 @@ fn case() -> impl Strategy<Value = Case> {
                     any::<bool>(),
                     any::<bool>(),
                 ),
-                (any::<bool>(), 1u32..=6, 0u32..=400),
+                (any::<bool>(), 1u32..=6, 0u32..=400, any::<bool>()),
                 (any::<u64>(), any::<u64>(), 1u32..=40),
                 proptest::collection::vec(-8i32..=8, o),
             )
@@ -50,7 +51,7 @@ fn case() -> impl Strategy<Value = Case> {
         .prop_map(|(spec, sizes, flags, par, seeds, obs)| {
             let (m, lam, n, b, mu, d) = sizes;
             let (widening, alpha, eps, official, puct) = flags;
-            let (parallel, leaf_batch, extra_nodes) = par;
+            let (parallel, leaf_batch, extra_nodes, path_rewards) = par;
             let (world_seed, seed, cap) = seeds;
             let mut config = PlannerConfig {
                 compat: if official {
@@ -75,6 +76,12 @@ fn case() -> impl Strategy<Value = Case> {
                 parallel_expansion: parallel,
                 leaf_batch,
                 reroot_tolerance: 0.0,
+                // The official planner backs up leaf returns only.
+                value_backup: if path_rewards && !official {
+                    ValueBackup::PathRewards
+                } else {
+                    ValueBackup::LeafReturns
+                },
                 ..PlannerConfig::default()
             };
             config.max_nodes = 1 + m.max(b) + d + 1 + extra_nodes;
@@ -133,8 +140,17 @@ fn check_tree(
                 ch.visits,
                 ch.create_weight
             );
-            // RandomWorld returns lie in [-1, 1]; q and every discounted backup stay inside.
-            prop_assert!(ch.q >= -1.0 - 1e-9 && ch.q <= 1.0 + 1e-9, "q {}", ch.q);
+            // RandomWorld returns lie in [-1, 1]; q and every discounted backup stay inside. A
+            // path-reward backup adds γ^L·(G' − R̂1) per level below: at most 2 per level.
+            let q_bound = match c.config.value_backup {
+                ValueBackup::LeafReturns => 1.0,
+                ValueBackup::PathRewards => 1.0 + 2.0 * c.config.depth as f64,
+            };
+            prop_assert!(
+                ch.q.is_finite() && ch.q.abs() <= q_bound + 1e-9,
+                "q {}",
+                ch.q
+            );
             prop_assert!(d.value >= -1.0 - 1e-9 && d.value <= 1.0 + 1e-9);
             // Widening respects its test: it only fired while |C| < ε·N^α (N only grows).
             let bound =
