@@ -181,7 +181,9 @@ pub fn settings_of(c: &PlannerConfig) -> PlannerSettings {
 }
 
 /// Applies `overrides` to `base`, checking each against the server limits and then the whole
-/// config against the model; errors name `overrides.<field>`.
+/// config against the model; errors name `overrides.<field>`. A request for `compat = official`
+/// that does not name `value_backup` gets the official backup (leaf returns) whatever the model's
+/// default: asking for the official planner is asking for its values too.
 pub fn apply_overrides(
     base: &PlannerConfig,
     overrides: &PlannerSettings,
@@ -192,6 +194,12 @@ pub fn apply_overrides(
     for setting in &SETTINGS {
         (setting.apply)(overrides, &mut c, &cfg.limits)
             .map_err(|why| ServeError::invalid(format!("overrides.{}", setting.wire), why))?;
+    }
+    if c.compat == Compat::Official
+        && overrides.compat.is_some()
+        && overrides.value_backup.is_none()
+    {
+        c.value_backup = ValueBackup::LeafReturns;
     }
     c.max_nodes = c.max_nodes.min(cfg.limits.max_tree_nodes);
     c.validate(spec)?;
@@ -287,6 +295,30 @@ mod tests {
         };
         let back = apply_overrides(&PlannerConfig::default(), &settings_of(&c), &cfg, &spec());
         assert_eq!(back, Ok(c));
+    }
+
+    #[test]
+    fn asking_for_the_official_planner_gets_its_backup_unless_the_request_names_one() {
+        let cfg = ServerConfig::default();
+        let model_default = PlannerConfig {
+            value_backup: ValueBackup::PathRewards,
+            ..PlannerConfig::default()
+        };
+        let official = PlannerSettings {
+            compat: Some("official".into()),
+            ..Default::default()
+        };
+        let c = apply_overrides(&model_default, &official, &cfg, &spec()).unwrap();
+        assert_eq!(
+            (c.compat, c.value_backup),
+            (Compat::Official, ValueBackup::LeafReturns)
+        );
+        let contradictory = PlannerSettings {
+            value_backup: Some("path_rewards".into()),
+            ..official
+        };
+        let e = apply_overrides(&model_default, &contradictory, &cfg, &spec()).unwrap_err();
+        assert!(e.to_string().contains("value_backup"), "{e}");
     }
 
     #[test]
