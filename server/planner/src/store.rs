@@ -248,8 +248,8 @@ impl TableStore {
         )
     }
 
-    /// The mean R̂1 and p_term of the cached outcomes of entry `e` that lead to `state`, as
-    /// (Σ R̂1, Σ p_term, count).
+    /// The sums of R̂1 and p_term over the cached outcomes of entry `e` that lead to `state`, and
+    /// how many there are: (Σ R̂1, Σ p_term, count).
     pub(crate) fn arrivals_at(&self, e: EntryId, state: StateId) -> (f64, f64, u32) {
         let mut acc = (0.0, 0.0, 0);
         for o in self.outcomes(e) {

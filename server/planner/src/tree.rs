@@ -8,7 +8,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::config::ValueBackup;
-use super::store::{EntryId, StateId, StateStore, TableId, TableStore, NONE};
+use super::store::{support_cost, EntryId, StateId, StateStore, TableId, TableStore, NONE};
 
 #[derive(Debug, Clone)]
 pub(crate) struct DecisionNode {
@@ -189,7 +189,7 @@ impl Tree {
                 q,
                 n: create_weight,
                 create_weight,
-                penalty: support_penalty * tables.e_support[entry as usize] as f64,
+                penalty: support_cost(support_penalty, tables.e_support[entry as usize]),
                 vl: 0,
                 pending_widen: false,
                 first_child: NONE,
