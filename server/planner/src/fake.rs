@@ -23,6 +23,11 @@ pub struct FakeDecode {
     pub p_term: f32,
 }
 
+/// [k] equal probabilities: a prior or an outcome model that prefers nothing.
+pub fn uniform(k: usize) -> Vec<f32> {
+    vec![1.0 / k as f32; k]
+}
+
 /// A model given as functions.
 pub trait FakeWorld {
     /// Sizes.

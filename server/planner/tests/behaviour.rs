@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use lmap_planner::fake::{FakeDecode, FakeWorld, RandomWorld, WorldEvaluator};
+use lmap_planner::fake::{uniform, FakeDecode, FakeWorld, RandomWorld, WorldEvaluator};
 use lmap_planner::{
     decide, plan, ChanceSnapshot, Clock, Compat, DecisionSnapshot, EpisodeSearch, Evaluator,
     ManualClock, ModelRequest, ModelResponse, ModelSpec, PlannerConfig, PlannerError, PlannerMode,
@@ -20,10 +20,6 @@ fn spec(k: usize) -> ModelSpec {
         macro_len: 3,
         codebook_size: k,
     }
-}
-
-fn uniform(k: usize) -> Vec<f32> {
-    vec![1.0 / k as f32; k]
 }
 
 /// Root state 0. Code 0 ("safe") always leads to state 1 (value 5); code 1 ("risky") leads to

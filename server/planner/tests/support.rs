@@ -2,7 +2,7 @@
 //! plain search follows the promise, the support-aware search stays where the model knows the
 //! answer.
 
-use lmap_planner::fake::{FakeDecode, FakeWorld, WorldEvaluator};
+use lmap_planner::fake::{uniform, FakeDecode, FakeWorld, WorldEvaluator};
 use lmap_planner::{
     decide, EpisodeSearch, EvalError, Evaluator, ManualClock, ModelRequest, ModelResponse,
     ModelSpec, PlannerConfig, SupportMeasure,
@@ -28,7 +28,7 @@ impl FakeWorld for UntrainedRegion {
     }
     fn code_probs(&self, s: &[f32]) -> Vec<f32> {
         if s[0] > 1.0 {
-            vec![0.5, 0.5]
+            uniform(2)
         } else {
             vec![0.9, 0.1]
         }

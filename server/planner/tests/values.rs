@@ -2,7 +2,7 @@
 //! consistent returns-to-go (R̂0 = the macro's rewards + γ^L·R̂1): counting only the leaf's
 //! return-to-go prefers the path that earns later; counting the rewards along the path does not.
 
-use lmap_planner::fake::{FakeDecode, FakeWorld, WorldEvaluator};
+use lmap_planner::fake::{uniform, FakeDecode, FakeWorld, WorldEvaluator};
 use lmap_planner::{decide, EpisodeSearch, ManualClock, ModelSpec, PlannerConfig, ValueBackup};
 
 const SPEC: ModelSpec = ModelSpec {
@@ -28,10 +28,10 @@ impl FakeWorld for Liquidation {
         SPEC
     }
     fn code_probs(&self, _s: &[f32]) -> Vec<f32> {
-        vec![0.5, 0.5]
+        uniform(2)
     }
     fn outcome_probs(&self, _s: &[f32], _z: u32) -> Vec<f32> {
-        vec![0.5, 0.5]
+        uniform(2)
     }
     fn decode(&self, s: &[f32], z: u32, _zp: Option<u32>) -> FakeDecode {
         let holding = s[0] > 0.5;
@@ -64,10 +64,10 @@ impl FakeWorld for TerminalPromise {
         SPEC
     }
     fn code_probs(&self, _s: &[f32]) -> Vec<f32> {
-        vec![0.5, 0.5]
+        uniform(2)
     }
     fn outcome_probs(&self, _s: &[f32], _z: u32) -> Vec<f32> {
-        vec![0.5, 0.5]
+        uniform(2)
     }
     fn decode(&self, s: &[f32], z: u32, _zp: Option<u32>) -> FakeDecode {
         // (R̂0, next state, R̂1, p_term)
