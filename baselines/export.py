@@ -1,9 +1,10 @@
 """Export a d3rlpy actor (BC / IQL / CQL with the default ReLU VectorEncoder) to lmap's ActorPolicy .npz.
 
 The deterministic action of all three is ``tanh(mu(encoder(obs)))``, which ActorPolicy computes with
-``--deterministic``.  The export checks itself: the saved file is loaded back with the project's own
-``lmap_client.policy.ActorPolicy`` and compared with d3rlpy's ``predict`` on dataset observations; it
-raises when the max abs difference exceeds ``TOLERANCE``.
+``--deterministic``; BC's actor has no spread, so its file says ``"policy": "deterministic"`` and is never
+sampled (IQL's and CQL's say ``"gaussian"``).  The export checks itself: the saved file is loaded back
+with the project's own ``lmap_client.policy.ActorPolicy`` and compared with d3rlpy's ``predict`` on
+dataset observations; it raises when the max abs difference exceeds ``TOLERANCE``.
 
 Standalone use (re-export a saved model)::
 
@@ -38,7 +39,8 @@ def _np(t) -> np.ndarray:
 
 
 def actor_arrays(algo):
-    """(layers, mu, log_std) of a d3rlpy deterministic or Gaussian actor with a ReLU VectorEncoder."""
+    """(layers, mu, log_std, kind) of a d3rlpy deterministic or Gaussian actor with a ReLU VectorEncoder;
+    kind is "deterministic" (log_std a zero placeholder, never to be sampled) or "gaussian"."""
     import torch
     from d3rlpy.models.torch.encoders import VectorEncoder
     from d3rlpy.models.torch.policies import DeterministicPolicy, NormalPolicy
@@ -61,6 +63,7 @@ def actor_arrays(algo):
     if isinstance(policy, DeterministicPolicy):
         mu = (_np(policy._fc.weight), _np(policy._fc.bias))
         log_std = (np.zeros((act_dim, hidden), np.float32), np.zeros(act_dim, np.float32))
+        kind = "deterministic"
     elif isinstance(policy, NormalPolicy):
         mu = (_np(policy._mu.weight), _np(policy._mu.bias))
         if policy._use_std_parameter:
@@ -71,17 +74,18 @@ def actor_arrays(algo):
         else:
             # ActorPolicy clips to [-20, 2]; d3rlpy clamps to [min_logstd, max_logstd] (only sampling uses it).
             log_std = (_np(policy._logstd.weight), _np(policy._logstd.bias))
+        kind = "gaussian"
     else:
         raise ValueError(f"unsupported policy {type(policy).__name__}")
-    return layers, mu, log_std
+    return layers, mu, log_std, kind
 
 
 def export_actor(algo, observations: np.ndarray, path: str | os.PathLike, meta: dict | None = None,
                  n_check: int = N_CHECK, seed: int = 12345) -> dict:
     """Write the .npz, reload it with ActorPolicy and check it against ``algo.predict``; raise on mismatch."""
     ActorPolicy = _actor_policy_class()
-    layers, mu, log_std = actor_arrays(algo)
-    ActorPolicy(layers, mu, log_std, meta).save(path)
+    layers, mu, log_std, kind = actor_arrays(algo)
+    ActorPolicy(layers, mu, log_std, {**(meta or {}), "policy": kind}).save(path)
     loaded = ActorPolicy.load(path)
 
     rng = np.random.default_rng(seed)

@@ -2,6 +2,8 @@
 
 The weights are the ones stable-baselines3's SAC learns (``actor.latent_pi``, ``actor.mu``,
 ``actor.log_std``), exported to a small ``.npz`` so that datasets can be rebuilt without torch.
+The same file holds the offline baselines' actors (``baselines/export.py``); a deterministic one
+(d3rlpy's BC) says so in its metadata (``"policy": "deterministic"``) and has no spread to sample.
 """
 
 from __future__ import annotations
@@ -29,6 +31,11 @@ class ActorPolicy:
         self.meta = meta or {}
 
     @property
+    def deterministic(self) -> bool:
+        """A policy trained without a spread (its log_std head is a placeholder): always tanh(mu)."""
+        return self.meta.get("policy") == "deterministic"
+
+    @property
     def obs_dim(self) -> int:
         return int(self.layers[0][0].shape[1])
 
@@ -45,9 +52,10 @@ class ActorPolicy:
         return mu, log_std
 
     def act(self, obs: npt.ArrayLike, rng: np.random.Generator | None = None) -> tuple[Array, float]:
-        """An action in [-1, 1]^A and its log-probability; deterministic (tanh(mu)) when rng is None."""
+        """An action in [-1, 1]^A and its log-probability; deterministic (tanh(mu)) when rng is None
+        or the policy is (sampling its placeholder log_std would add noise it never had)."""
         mu, log_std = self._heads(obs)
-        if rng is None:
+        if rng is None or self.deterministic:
             return np.tanh(mu), float("nan")
         std = np.exp(log_std)
         eps = rng.standard_normal(mu.shape).astype(np.float32)

@@ -26,6 +26,7 @@ from lmap_client.farm import (
     planner_seed,
     write_outputs,
 )
+from lmap_client.policy import ActorPolicy
 
 ENV = "lmap/CurrencyExchange-v0"
 
@@ -115,6 +116,31 @@ def test_random_and_actor_over_two_workers(tmp_path, actor_path):
         data = json.loads((out / "results.json").read_text())
         assert data["summary"]["return"]["mean"] == pytest.approx(s["return"]["mean"])
         assert data["config"]["policy"] == policy and data["csv_columns"] == CSV_COLUMNS
+
+
+def test_a_deterministic_actor_is_not_sampled_even_without_the_flag(tmp_path):
+    """An offline baseline's deterministic actor (d3rlpy BC) carries a placeholder log_std of 0; sampling it
+    would add noise of std 1 it never had and score it at the random data's level."""
+    # A first layer scaled down so that currency's observations (money up to 100) leave tanh unsaturated.
+    base = tiny_actor(3, 1, seed=4)
+    layers = [(base.layers[0][0] * 1e-3, base.layers[0][1]), *base.layers[1:]]
+    gaussian = ActorPolicy(layers, base.mu, base.log_std, {"algo": "iql", "policy": "gaussian"})
+    deterministic = ActorPolicy(layers, base.mu, base.log_std, {"algo": "bc", "policy": "deterministic"})
+    gaussian.save(tmp_path / "iql.npz")
+    deterministic.save(tmp_path / "bc.npz")
+    obs = np.array([0.1, 0.2, 0.3])
+    assert deterministic.deterministic and not gaussian.deterministic
+    rng = np.random.default_rng(0)
+    assert gaussian.act(obs, rng)[0] != gaussian.act(obs, None)[0]
+    assert deterministic.act(obs, rng)[0] == deterministic.act(obs, None)[0]
+
+    def returns(name, **kw):
+        cfg = FarmConfig(env_id=ENV, policy=f"actor:{tmp_path / name}", episodes=3, workers=1, seed=100, **kw)
+        return [r["return"] for r in evaluate(cfg, progress=False).rows]
+
+    # The same weights: sampling shows in the returns of the Gaussian actor, not in those of BC's.
+    assert returns("iql.npz") != returns("iql.npz", deterministic=True) == returns("bc.npz", deterministic=True)
+    assert returns("bc.npz") == returns("bc.npz", deterministic=True)
 
 
 def test_normalized_score_for_locomotion_and_given_refs():
