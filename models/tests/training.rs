@@ -338,7 +338,22 @@ fn killed_anywhere_a_run_resumes_to_the_uninterrupted_result() {
         } else {
             (Some(done + commits), per_step.mul_f64(k.extra))
         };
-        if !start_and_kill(args, &crashed, k.phase, target, extra) {
+        // A run that finishes before its kill (a loaded machine's timing) would leave the phase
+        // complete and every later kill of it nothing to land in: put the directory back as it
+        // was and try again, sooner.
+        let before = tmp.path().join("before-kill");
+        let mut landed = false;
+        for attempt in 0..3 {
+            let _ = std::fs::remove_dir_all(&before);
+            copy_dir(&crashed, &before);
+            if start_and_kill(args, &crashed, k.phase, target, extra / (1 << attempt)) {
+                landed = true;
+                break;
+            }
+            std::fs::remove_dir_all(&crashed).unwrap();
+            copy_dir(&before, &crashed);
+        }
+        if !landed {
             continue;
         }
         kills += 1;
