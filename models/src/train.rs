@@ -1007,6 +1007,15 @@ pub fn train_vqvae(
                     dir.display()
                 )));
             }
+            if existing.loss != manifest.loss {
+                return Err(ModelError::Checkpoint(format!(
+                    "{}: its training used other loss settings ({:?}, asked: {:?}); resume with \
+                     the same ones or choose another --out",
+                    dir.display(),
+                    existing.loss,
+                    manifest.loss
+                )));
+            }
             existing
         } else {
             manifest

@@ -30,6 +30,26 @@ pub struct VqLossConfig {
     pub ema_epsilon: f64,
     /// A code whose EMA count falls below this is restarted at a random encoder output.
     pub dead_code_threshold: f64,
+    /// The expectile τ the decoder's returns are fitted to: 0.5 is their mean (plain squared
+    /// error, ALGORITHM §2); τ > 0.5 an upper expectile, the return of a macro at a state when the
+    /// data's better continuations follow it (IQL's in-sample maximum). Codes are assigned without
+    /// the return, so this changes what R̂ says of a macro, never which macro a code is.
+    #[serde(default = "mean_expectile")]
+    pub return_expectile: f64,
+}
+
+fn mean_expectile() -> f64 {
+    0.5
+}
+
+/// u² weighted by 2·|τ − 1(u < 0)|, u = target − prediction: the expectile loss scaled so that
+/// τ = 0.5 is exactly the plain square.
+pub fn expectile_square(u: &Tensor, tau: f64) -> Tensor {
+    let square = u.square();
+    if tau == 0.5 {
+        return square;
+    }
+    square * (u.gt(0.0).to_kind(Kind::Float) * (4.0 * tau - 2.0) + (2.0 - 2.0 * tau))
 }
 
 impl Default for VqLossConfig {
@@ -44,6 +64,7 @@ impl Default for VqLossConfig {
             ema_decay: 0.99,
             ema_epsilon: 1e-5,
             dead_code_threshold: 1e-3,
+            return_expectile: 0.5,
         }
     }
 }
@@ -327,14 +348,29 @@ impl VqVae {
             0,
         );
         let live: Tensor = (terminal.ones_like() - terminal).unsqueeze(-1);
-        let reconstruction = ((&pred - tokens).square() * &weights * &live).mean(Kind::Float);
+        let tau = cfg.return_expectile;
+        let error = tokens - &pred;
+        let squares = if tau == 0.5 {
+            error.square()
+        } else {
+            Tensor::cat(
+                &[
+                    expectile_square(&error.narrow(-1, 0, 1), tau),
+                    error.narrow(-1, 1, d - 1).square(),
+                ],
+                -1,
+            )
+        };
+        let reconstruction = (squares * &weights * &live).mean(Kind::Float);
         let terminal_loss = p_term
             .clamp(1e-6, 1.0 - 1e-6)
             .binary_cross_entropy::<Tensor>(terminal, None, tch::Reduction::Mean);
-        let returns = pred.select(-1, 0).mean_dim(1, false, Kind::Float).mse_loss(
-            &tokens.select(-1, 0).mean_dim(1, false, Kind::Float),
-            tch::Reduction::Mean,
-        );
+        let window_return = |t: &Tensor| t.select(-1, 0).mean_dim(1, false, Kind::Float);
+        let returns = if tau == 0.5 {
+            window_return(&pred).mse_loss(&window_return(tokens), tch::Reduction::Mean)
+        } else {
+            expectile_square(&(window_return(tokens) - window_return(&pred)), tau).mean(Kind::Float)
+        };
         let next_state = pred
             .select(1, 1)
             .narrow(-1, 1, o)

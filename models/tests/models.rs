@@ -44,6 +44,55 @@ fn the_code_of_a_token_does_not_change_when_only_its_return_changes() {
     assert!(!before.equal(&model.codes(&moved, &terminal)));
 }
 
+/// The decoder's loss terms at `tokens` whose return column is the model's own prediction moved
+/// by `shift` (so the return's error is exactly `shift` on every token).
+fn losses_with_return_error(shift: f64, tau: f64) -> (f64, f64) {
+    tch::manual_seed(0);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let model = VqVae::new(&vs.root(), shape(), &common::tiny_model());
+    let d = shape().token_dim() as i64;
+    let tokens = Tensor::randn([32, 2, d], (Kind::Float, Device::Cpu));
+    let terminal = Tensor::zeros([32, 2], (Kind::Float, Device::Cpu));
+    let start = model.start_states(&tokens);
+    let zq = model.codebook.lookup(&model.codes(&tokens, &terminal));
+    let predicted = model.decode(&start, &zq, false).narrow(-1, 0, 1);
+    tch::no_grad(|| tokens.narrow(-1, 0, 1).copy_(&(predicted + shift)));
+    let cfg = VqLossConfig {
+        return_expectile: tau,
+        ..Default::default()
+    };
+    let l = model.decoder_losses(&start, &zq, &tokens, &terminal, &cfg, false);
+    (
+        l.reconstruction.double_value(&[]),
+        l.returns.double_value(&[]),
+    )
+}
+
+#[test]
+fn an_upper_return_expectile_weighs_a_return_predicted_too_low_more_than_one_too_high() {
+    // At τ = 0.5 (the default, the paper's squared error) an error of +1 costs what −1 does.
+    let (base, _) = losses_with_return_error(0.0, 0.5);
+    let (low, low_window) = losses_with_return_error(1.0, 0.5);
+    let (high, high_window) = losses_with_return_error(-1.0, 0.5);
+    assert!((low - high).abs() < 1e-6 && (low_window - high_window).abs() < 1e-6);
+    assert!(low > base + 1e-3);
+    // At τ = 0.9 the return's part of the loss is 0.9 against 0.1 of it: 9× for a prediction
+    // below the data's return, in the token terms and in the window-mean term alike.
+    let (base, _) = losses_with_return_error(0.0, 0.9);
+    let (low, low_window) = losses_with_return_error(1.0, 0.9);
+    let (high, high_window) = losses_with_return_error(-1.0, 0.9);
+    let ratio = (low - base) / (high - base);
+    assert!((ratio - 9.0).abs() < 1e-3, "token terms: {ratio}");
+    assert!(
+        (low_window / high_window - 9.0).abs() < 1e-3,
+        "window term: {low_window} / {high_window}"
+    );
+    // ... and the whole return error at τ = 0.5 is the mean of the two (2τ + 2(1 − τ) = 2).
+    let (base5, _) = losses_with_return_error(0.0, 0.5);
+    let (low5, _) = losses_with_return_error(1.0, 0.5);
+    assert!(((low - base) + (high - base) - 2.0 * (low5 - base5)).abs() < 1e-5);
+}
+
 #[test]
 fn one_ema_update_on_a_tiny_codebook_matches_the_formula() {
     let vs = nn::VarStore::new(Device::Cpu);

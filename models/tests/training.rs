@@ -8,8 +8,8 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use lmap_models::checkpoint::{
-    load_tensors, new_vqvae, read_manifest, verify_file, FileRecord, Manifest, PRIOR_FILE,
-    VQVAE_FILE,
+    load_tensors, new_vqvae, read_manifest, verify_file, FileRecord, Manifest, MANIFEST_FILE,
+    PRIOR_FILE, VQVAE_FILE,
 };
 use lmap_models::dataset::{RawDataset, TokenDataset};
 use lmap_models::train::{batch_windows, eval_vqvae, read_metrics, MetricsLine};
@@ -527,6 +527,34 @@ fn metrics_are_logged_once_per_step_and_the_served_weights_have_the_best_validat
 
     let e = err(&["plot", tmp.path().to_str().unwrap(), "--out", "/dev/null"]);
     assert!(e.contains("metrics.jsonl: no logged steps"), "{e}");
+}
+
+#[test]
+fn the_return_expectile_is_recorded_checked_and_kept_on_resume() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path());
+    let out = tmp.path().join("upper");
+    let with = |tau: &str, steps: u64| {
+        let mut a = vqvae_args(&data, &out, steps, 10);
+        a.push(format!("--return-expectile={tau}"));
+        a
+    };
+    for bad in ["1", "0", "-0.2", "NaN"] {
+        let e = err(&strs(&with(bad, 10)));
+        assert!(e.contains("--return-expectile"), "{bad}: {e}");
+    }
+    assert!(
+        !out.join(MANIFEST_FILE).exists(),
+        "a refused run wrote nothing"
+    );
+    ok(&strs(&with("0.8", 10)));
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join(MANIFEST_FILE)).unwrap()).unwrap();
+    assert_eq!(manifest["loss"]["return_expectile"], 0.8);
+    // Resuming with other loss settings would train one model on two objectives.
+    let e = err(&strs(&with("0.5", 20)));
+    assert!(e.contains("other loss settings"), "{e}");
+    ok(&strs(&with("0.8", 20)));
 }
 
 #[test]

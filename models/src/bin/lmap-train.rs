@@ -326,6 +326,11 @@ struct VqvaeArgs {
     /// Norm of the alignment term: l2 (paper) or l1 (official code).
     #[arg(long, default_value = "l2")]
     alignment: String,
+    /// Expectile the decoder's returns are fitted to: 0.5 (the default) their mean, as the paper;
+    /// above 0.5 an upper expectile (what a macro earns when the data's better continuations
+    /// follow it).
+    #[arg(long, default_value_t = 0.5)]
+    return_expectile: f64,
     /// Override the preset's width (for small experiments and tests).
     #[arg(long)]
     width: Option<usize>,
@@ -550,9 +555,16 @@ fn main() -> Result<()> {
                 "l1" => Alignment::L1,
                 other => bail!("--alignment: {other:?}, expected l2 or l1"),
             };
+            if !(a.return_expectile > 0.0 && a.return_expectile < 1.0) {
+                bail!(
+                    "--return-expectile: {}, expected a number between 0 and 1 (0.5: the mean)",
+                    a.return_expectile
+                );
+            }
             let (tokens, digest) = load_tokens(&a.data, &env)?;
             let loss = VqLossConfig {
                 alignment,
+                return_expectile: a.return_expectile,
                 ..Default::default()
             };
             let manifest = Manifest::new(env, tokens.shape, model, loss, tokens.normalizer.clone());
