@@ -44,10 +44,11 @@ fn the_code_of_a_token_does_not_change_when_only_its_return_changes() {
     assert!(!before.equal(&model.codes(&moved, &terminal)));
 }
 
-/// The decoder's loss terms at `tokens` whose return column is the model's own prediction moved
-/// by `shift` (so the return's error is exactly `shift` on every token).
-fn losses_with_return_error(shift: f64, tau: f64) -> (f64, f64) {
-    tch::manual_seed(0);
+/// A tiny VQ-VAE and a batch: `losses(shift, tau)` gives the decoder's reconstruction and
+/// window-return terms at tokens whose return column is the model's own prediction moved by
+/// `shift` (the return's error is exactly `shift` on every token). One model and one batch for
+/// every call: tests in this binary share tch's random generator.
+fn return_error_losses() -> impl Fn(f64, f64) -> (f64, f64) {
     let vs = nn::VarStore::new(Device::Cpu);
     let model = VqVae::new(&vs.root(), shape(), &common::tiny_model());
     let d = shape().token_dim() as i64;
@@ -55,21 +56,25 @@ fn losses_with_return_error(shift: f64, tau: f64) -> (f64, f64) {
     let terminal = Tensor::zeros([32, 2], (Kind::Float, Device::Cpu));
     let start = model.start_states(&tokens);
     let zq = model.codebook.lookup(&model.codes(&tokens, &terminal));
-    let predicted = model.decode(&start, &zq, false).narrow(-1, 0, 1);
-    tch::no_grad(|| tokens.narrow(-1, 0, 1).copy_(&(predicted + shift)));
-    let cfg = VqLossConfig {
-        return_expectile: tau,
-        ..Default::default()
-    };
-    let l = model.decoder_losses(&start, &zq, &tokens, &terminal, &cfg, false);
-    (
-        l.reconstruction.double_value(&[]),
-        l.returns.double_value(&[]),
-    )
+    let predicted = tch::no_grad(|| model.decode(&start, &zq, false).narrow(-1, 0, 1));
+    move |shift, tau| {
+        let moved = tokens.copy();
+        tch::no_grad(|| moved.narrow(-1, 0, 1).copy_(&(&predicted + shift)));
+        let cfg = VqLossConfig {
+            return_expectile: tau,
+            ..Default::default()
+        };
+        let l = tch::no_grad(|| model.decoder_losses(&start, &zq, &moved, &terminal, &cfg, false));
+        (
+            l.reconstruction.double_value(&[]),
+            l.returns.double_value(&[]),
+        )
+    }
 }
 
 #[test]
 fn an_upper_return_expectile_weighs_a_return_predicted_too_low_more_than_one_too_high() {
+    let losses_with_return_error = return_error_losses();
     // At τ = 0.5 (the default, the paper's squared error) an error of +1 costs what −1 does.
     let (base, _) = losses_with_return_error(0.0, 0.5);
     let (low, low_window) = losses_with_return_error(1.0, 0.5);
