@@ -33,7 +33,9 @@ pub struct VqLossConfig {
     /// The expectile τ the decoder's returns are fitted to: 0.5 is their mean (plain squared
     /// error, ALGORITHM §2); τ > 0.5 an upper expectile, the return of a macro at a state when the
     /// data's better continuations follow it (IQL's in-sample maximum). Codes are assigned without
-    /// the return, so this changes what R̂ says of a macro, never which macro a code is.
+    /// the return, so this changes what R̂ says of a macro, never which macro a code is. In a
+    /// stochastic environment an expectile of sampled returns also fits their luck and so flatters
+    /// risky macros: on currency 0.7 lost 11 points (`docs/support.md`).
     #[serde(default = "mean_expectile")]
     pub return_expectile: f64,
 }

@@ -76,11 +76,11 @@ fn return_error_losses() -> impl Fn(f64, f64) -> (f64, f64) {
 fn an_upper_return_expectile_weighs_a_return_predicted_too_low_more_than_one_too_high() {
     let losses_with_return_error = return_error_losses();
     // At τ = 0.5 (the default, the paper's squared error) an error of +1 costs what −1 does.
-    let (base, _) = losses_with_return_error(0.0, 0.5);
-    let (low, low_window) = losses_with_return_error(1.0, 0.5);
-    let (high, high_window) = losses_with_return_error(-1.0, 0.5);
-    assert!((low - high).abs() < 1e-6 && (low_window - high_window).abs() < 1e-6);
-    assert!(low > base + 1e-3);
+    let (base5, _) = losses_with_return_error(0.0, 0.5);
+    let (low5, low_window5) = losses_with_return_error(1.0, 0.5);
+    let (high5, high_window5) = losses_with_return_error(-1.0, 0.5);
+    assert!((low5 - high5).abs() < 1e-6 && (low_window5 - high_window5).abs() < 1e-6);
+    assert!(low5 > base5 + 1e-3);
     // At τ = 0.9 the return's part of the loss is 0.9 against 0.1 of it: 9× for a prediction
     // below the data's return, in the token terms and in the window-mean term alike.
     let (base, _) = losses_with_return_error(0.0, 0.9);
@@ -93,8 +93,6 @@ fn an_upper_return_expectile_weighs_a_return_predicted_too_low_more_than_one_too
         "window term: {low_window} / {high_window}"
     );
     // ... and the whole return error at τ = 0.5 is the mean of the two (2τ + 2(1 − τ) = 2).
-    let (base5, _) = losses_with_return_error(0.0, 0.5);
-    let (low5, _) = losses_with_return_error(1.0, 0.5);
     assert!(((low - base) + (high - base) - 2.0 * (low5 - base5)).abs() < 1e-5);
 }
 
