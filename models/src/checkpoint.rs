@@ -152,6 +152,10 @@ pub struct Manifest {
     /// The decoder ensemble trained on this VQ-VAE (`lmap-train ensemble`), absent without one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ensemble: Option<crate::ensemble::EnsembleRecord>,
+    /// Set when the decoder's returns were refitted to an in-sample value (`lmap-train
+    /// fit-returns`): from which checkpoint, how, and what it changed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fitted_returns: Option<crate::fitted_returns::FittedReturnsRecord>,
 }
 
 impl Manifest {
@@ -180,6 +184,7 @@ impl Manifest {
             import: None,
             planner: serde_json::Map::new(),
             ensemble: None,
+            fitted_returns: None,
         }
     }
 

@@ -679,6 +679,36 @@ impl TokenDataset {
         }
     }
 
+    /// What follows each token of windows: the step c = b + L after token k's macro (b its first
+    /// step). Returns, row-major, the normalized state s_c [B, T, O], the normalized return-to-go
+    /// R_c [B, T] and `live` [B, T]: 1 where c is a step of the trajectory, else 0 (the
+    /// trajectory ended inside the macro, or the token is padding) with state and return 0.
+    /// With these a token's return R_b = r + γ^L·R_c can have its continuation R_c replaced by
+    /// a value of s_c ([`crate::fitted_returns`]).
+    pub fn successors(&self, windows: &[usize]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let s = self.shape;
+        let (t, o) = (s.tokens_per_window, s.obs_dim);
+        let width = 1 + o + s.act_dim;
+        let mut states = vec![0f32; windows.len() * t * o];
+        let mut returns = vec![0f32; windows.len() * t];
+        let mut live = vec![0f32; windows.len() * t];
+        for (i, &w) in windows.iter().enumerate() {
+            for k in 0..t {
+                let b = self.starts[w] + k * s.macro_len;
+                let c = b + s.macro_len;
+                if !(self.valid[b] && self.valid[c]) {
+                    continue;
+                }
+                let row = &self.rows[c * width..(c + 1) * width];
+                let j = i * t + k;
+                returns[j] = row[0];
+                states[j * o..(j + 1) * o].copy_from_slice(&row[1..1 + o]);
+                live[j] = 1.0;
+            }
+        }
+        (states, returns, live)
+    }
+
     /// A batch of windows: tokens [B, T, token_dim] and terminal flags [B, T], row-major.
     pub fn batch(&self, windows: &[usize]) -> (Vec<f32>, Vec<f32>) {
         let t = self.shape.tokens_per_window;

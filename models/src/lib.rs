@@ -9,6 +9,7 @@ pub mod config;
 pub mod dataset;
 pub mod engine;
 pub mod ensemble;
+pub mod fitted_returns;
 pub mod fuzzing;
 pub mod inference;
 pub mod measure;

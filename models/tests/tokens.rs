@@ -117,3 +117,53 @@ fn a_constant_dimension_normalizes_to_zero_not_nan() {
     assert!(tok.iter().all(|v| v.is_finite()));
     assert_eq!(tok[1], 0.0);
 }
+
+#[test]
+fn successors_are_the_step_after_each_macro_and_bootstrapped_targets_replace_its_return() {
+    // macro_len 2, 2 tokens: trajectory A is steps 0..3 of the file, B steps 3..7.
+    let (raw, e) = (data(), env());
+    let d = TokenDataset::new(&raw, &e).unwrap();
+    let n = &d.normalizer;
+    let rtg = returns_to_go(&raw, &e);
+    let ret = |i: usize| (rtg[i] - n.return_mean) / n.return_std;
+    let obs = |i: usize| n.normalize_obs(&raw.observations[i..i + 1])[0];
+    let windows = [0, 1, 3, 4];
+    let (states, returns, live) = d.successors(&windows);
+    // Window 0: token 0 is followed by A's step 2; token 1 (step 2) ends A inside its macro.
+    // Window 1: token 0 (step 1) ends A inside its macro; token 1 is padding.
+    // Windows 3 and 4 (B's steps 0 and 1): token 0 is followed by B's steps 2 and 3; B's
+    // time-out ends token 1 inside its macro.
+    assert_eq!(live, vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0]);
+    assert_eq!(
+        states,
+        vec![obs(2), 0.0, 0.0, 0.0, obs(5), 0.0, obs(6), 0.0]
+    );
+    assert_eq!(
+        returns,
+        vec![ret(2), 0.0, 0.0, 0.0, ret(5), 0.0, ret(6), 0.0]
+    );
+
+    // With a constant value V = 3 (normalized), a followed token's target is
+    // R_b + γ^L·(3 − R_c); the others keep their return, and no other column changes.
+    let (tokens, _) = d.batch(&windows);
+    let dim = d.shape.token_dim() as i64;
+    let t = tch::Tensor::from_slice(&tokens).view([4, 2, dim]);
+    let value = tch::nn::func(|s| s.narrow(-1, 0, 1).zeros_like() + 3.0);
+    let y = lmap_models::fitted_returns::bootstrapped_targets(&d, &windows, &t, &value, 0.25);
+    let got = Vec::<f32>::try_from(y.select(-1, 0).reshape([-1])).unwrap();
+    let gl = 0.25f32;
+    let want = [
+        ret(0) + gl * (3.0 - ret(2)),
+        ret(2),
+        ret(1),
+        0.0,
+        ret(3) + gl * (3.0 - ret(5)),
+        ret(5),
+        ret(4) + gl * (3.0 - ret(6)),
+        ret(6),
+    ];
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!((g - w).abs() < 1e-6, "token {i}: {g} vs {w}");
+    }
+    assert!(y.narrow(-1, 1, dim - 1).equal(&t.narrow(-1, 1, dim - 1)));
+}

@@ -821,6 +821,82 @@ fn a_decoder_ensemble_shares_the_codebook_resumes_head_by_head_and_serves_its_sp
 
 /// `lmap-train inspect DIR | head`: the reader leaves before the output ends, and the tool ends as
 /// Unix tools do (by SIGPIPE), not with a panic.
+fn fit_args(data: &Path, ckpt: &Path, out: &Path, expectile: &str, warmup: &str) -> Vec<String> {
+    let mut a: Vec<String> = [
+        "fit-returns",
+        "--batch-size",
+        "32",
+        "--lr",
+        "1e-3",
+        "--seed",
+        "3",
+        "--steps",
+        "40",
+        "--quiet",
+    ]
+    .map(String::from)
+    .to_vec();
+    a.extend(["--data".into(), data.display().to_string()]);
+    a.extend(["--ckpt".into(), ckpt.display().to_string()]);
+    a.extend(["--out".into(), out.display().to_string()]);
+    a.extend(["--expectile".into(), expectile.into()]);
+    a.extend(["--warmup-steps".into(), warmup.into()]);
+    a
+}
+
+#[test]
+fn refitted_returns_change_only_the_decoder_into_a_new_checkpoint_that_names_its_source() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path());
+    let dir = tmp.path().join("ckpt");
+    complete(
+        &vqvae_args(&data, &dir, 30, 10),
+        &prior_args(&data, &dir, 30, 10),
+        &dir,
+    );
+    let out = tmp.path().join("fitted");
+    ok(&strs(&fit_args(&data, &dir, &out, "0.9", "10")));
+    let source = Checkpoint::load(&dir, Device::Cpu).unwrap();
+    let fitted = Checkpoint::load(&out, Device::Cpu).unwrap();
+    let record = fitted.manifest.fitted_returns.clone().unwrap();
+    assert_eq!(record.source_digest, source.digest().unwrap());
+    assert_eq!((record.fit.expectile, record.fit.warmup_steps), (0.9, 10));
+    assert_eq!(record.training.steps, 40);
+    assert!(record.training.cpu_seconds > 0.0);
+    assert!(record.mean_target_lift.is_finite());
+    assert!(record.validation_after["returns"].is_finite());
+    // The encoder and codebook (so every code) and the prior are the source's; the decoder is not.
+    let before = tensors_under(&source.vqvae_vs, "");
+    let mut decoder_moved = false;
+    for (name, t) in tensors_under(&fitted.vqvae_vs, "") {
+        let same = t.equal(&before[&name]);
+        if name.starts_with("decoder.") {
+            decoder_moved |= !same;
+        } else {
+            assert!(same, "{name} changed");
+        }
+    }
+    assert!(decoder_moved, "no decoder tensor changed");
+    assert_eq!(
+        std::fs::read(dir.join(PRIOR_FILE)).unwrap(),
+        std::fs::read(out.join(PRIOR_FILE)).unwrap()
+    );
+    let shown = text(&ok(&["inspect", out.to_str().unwrap()]));
+    assert!(shown.contains("fitted      returns refitted"), "{shown}");
+
+    // A checkpoint is never overwritten, a refit is not refitted, and bad settings are named.
+    let e = err(&strs(&fit_args(&data, &dir, &out, "0.9", "10")));
+    assert!(e.contains("already holds a checkpoint"), "{e}");
+    let again = tmp.path().join("again");
+    let e = err(&strs(&fit_args(&data, &out, &again, "0.9", "10")));
+    assert!(e.contains("fitted_returns"), "{e}");
+    let e = err(&strs(&fit_args(&data, &dir, &again, "1", "10")));
+    assert!(e.contains("expectile: 1"), "{e}");
+    let e = err(&strs(&fit_args(&data, &dir, &again, "0.7", "40")));
+    assert!(e.contains("warmup_steps: 40"), "{e}");
+    assert!(!again.join(MANIFEST_FILE).exists());
+}
+
 #[test]
 fn inspect_into_a_pipe_whose_reader_left_ends_quietly() {
     use std::os::unix::process::ExitStatusExt;

@@ -38,6 +38,10 @@ enum Command {
     /// codebook, each on a bootstrap resample of the training windows (for the planner's
     /// `support_measure = ensemble`). Resumes after the last finished head.
     Ensemble(EnsembleArgs),
+    /// Refit a trained checkpoint's decoder returns to an in-sample value (IQL on macros:
+    /// bootstrapped targets r + γ^L·V(s′), V the τ-expectile of the returns over the data's codes),
+    /// encoder, codebook and prior unchanged; writes a new checkpoint to --out.
+    FitReturns(FitReturnsArgs),
     /// Print a checkpoint's manifest summary (validates it, its tensors and their digests).
     Inspect { dir: PathBuf },
     /// Draw a checkpoint's training and validation curves (from its metrics.jsonl) as a PNG.
@@ -381,6 +385,32 @@ struct EnsembleArgs {
     train: Loop,
 }
 
+#[derive(Args)]
+struct FitReturnsArgs {
+    /// The checkpoint directory (VQ-VAE and prior trained).
+    #[arg(long)]
+    ckpt: PathBuf,
+    /// The dataset the VQ-VAE was trained on.
+    #[arg(long)]
+    data: PathBuf,
+    /// The new checkpoint directory (must not hold one).
+    #[arg(long)]
+    out: PathBuf,
+    /// τ of the value's expectile over the data's codes: 0.5 evaluates the behaviour, above 0.5
+    /// continues with the data's better macros.
+    #[arg(long, default_value_t = 0.7)]
+    expectile: f64,
+    /// Steps at the start that fit only the value network.
+    #[arg(long, default_value_t = 500)]
+    warmup_steps: u64,
+    /// Polyak rate of the target value network.
+    #[arg(long, default_value_t = 0.005)]
+    target_rate: f64,
+    /// The split is the VQ-VAE's (--val-fraction and --eval-every are not used).
+    #[command(flatten)]
+    train: Loop,
+}
+
 /// The manifest of the checkpoint `ckpt` and the dataset `data` read for it (checked in a child
 /// first), with its digest and file name; a warning when it is not the file the VQ-VAE was
 /// trained on.
@@ -611,6 +641,24 @@ fn main() -> Result<()> {
             )?;
             println!("{}", serde_json::to_string_pretty(&m.ensemble)?);
         }
+        Command::FitReturns(a) => {
+            let (_, tokens, digest, name) = checkpoint_data(&a.ckpt, &a.data)?;
+            let fit = lmap_models::fitted_returns::FitConfig {
+                expectile: a.expectile,
+                warmup_steps: a.warmup_steps,
+                target_rate: a.target_rate,
+            };
+            let m = lmap_models::fitted_returns::fit_returns(
+                &tokens,
+                &name,
+                &digest,
+                &a.train.config(0.0)?,
+                &fit,
+                &a.ckpt,
+                &a.out,
+            )?;
+            println!("{}", serde_json::to_string_pretty(&m.fitted_returns)?);
+        }
         Command::PlannerDefaults { ckpt, sets, clear } => {
             let mut m = lmap_models::checkpoint::read_manifest(&ckpt)
                 .with_context(|| format!("--ckpt {}", ckpt.display()))?;
@@ -713,6 +761,24 @@ fn main() -> Result<()> {
                 println!(
                     "  ensemble    {} extra decoders, {} steps each (seed {}, {:.0} s wall, {:.0} s CPU); {val}",
                     e.extra_heads, t.steps, t.seed, t.wall_seconds, t.cpu_seconds
+                );
+            }
+            if let Some(f) = &m.fitted_returns {
+                let t = &f.training;
+                let returns = |v: &std::collections::BTreeMap<String, f64>| {
+                    v.get("returns")
+                        .map_or("-".to_string(), |x| format!("{x:.4}"))
+                };
+                println!(
+                    "  fitted      returns refitted from {} (expectile {}, {} steps, {:.0} s CPU); \
+                     mean target lift {:.3}; val returns vs Monte Carlo {} -> {}",
+                    f.source,
+                    f.fit.expectile,
+                    t.steps,
+                    t.cpu_seconds,
+                    f.mean_target_lift,
+                    returns(&f.validation_before),
+                    returns(&f.validation_after)
                 );
             }
             for (name, v) in [
