@@ -161,12 +161,9 @@ fn eval_decoder(
     mean_over_windows(data, windows, Device::Cpu, |tokens, terminal| {
         let zq = encoder.codebook.lookup(&encoder.codes(tokens, terminal));
         let start = encoder.start_states(tokens);
-        let l = model.decoder_losses(&start, &zq, tokens, terminal, cfg, false);
-        l.named()
-            .into_iter()
-            .filter(|(name, _)| LOGGED.contains(name))
-            .map(|(name, v)| (name, v.double_value(&[])))
-            .collect()
+        model
+            .decoder_losses(&start, &zq, tokens, terminal, cfg, false)
+            .values(&LOGGED)
     })
 }
 
@@ -285,10 +282,9 @@ pub fn train_ensemble(
             let done = step + 1;
             if done.is_multiple_of(250) || done == cfg.steps {
                 last = l
-                    .named()
+                    .values(&LOGGED)
                     .into_iter()
-                    .filter(|(name, _)| LOGGED.contains(name))
-                    .map(|(name, v)| (name.to_string(), v.double_value(&[])))
+                    .map(|(name, v)| (name.to_string(), v))
                     .collect();
                 if cfg.progress {
                     eprintln!(

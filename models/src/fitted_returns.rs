@@ -102,14 +102,6 @@ const LOGGED: [&str; 5] = [
     "first_action",
 ];
 
-fn named_losses(l: &crate::vqvae::DecoderLosses) -> Vec<(&'static str, f64)> {
-    l.named()
-        .into_iter()
-        .filter(|(name, _)| LOGGED.contains(name))
-        .map(|(name, v)| (name, v.double_value(&[])))
-        .collect()
-}
-
 /// Return targets of the windows `idx` (their tokens [B, T, token_dim], normalized): the tokens
 /// with their return column replaced by R_b + γ^L·live·(V(s_c) − R_c) (normalized units: the
 /// mean cancels), i.e. the macro's own rewards plus the discounted value V ([B·T, O] → [B·T, 1])
@@ -171,7 +163,6 @@ fn check(fit: &FitConfig, cfg: &TrainConfig) -> Result<(), ModelError> {
 /// Refits the returns of the checkpoint `src` (trained on `data`) and writes the result to `out`,
 /// a new checkpoint directory (refused if it already holds one). Not resumable: on the shipped
 /// sizes it takes minutes; a killed run leaves no manifest in `out` and is started again.
-#[allow(clippy::too_many_arguments)]
 pub fn fit_returns(
     data: &TokenDataset,
     dataset_name: &str,
@@ -226,7 +217,9 @@ pub fn fit_returns(
         mean_over_windows(data, &split.validation, Device::Cpu, |tokens, terminal| {
             let zq = model.codebook.lookup(&model.codes(tokens, terminal));
             let start = model.start_states(tokens);
-            named_losses(&model.decoder_losses(&start, &zq, tokens, terminal, &loss_cfg, false))
+            model
+                .decoder_losses(&start, &zq, tokens, terminal, &loss_cfg, false)
+                .values(&LOGGED)
         })
     };
     let validation_before = eval_mc(model);
@@ -269,7 +262,8 @@ pub fn fit_returns(
             l.total.backward();
             opt.clip_and_step(cfg);
             if (step + 1).is_multiple_of(250) || step + 1 == cfg.steps {
-                last = named_losses(&l)
+                last = l
+                    .values(&LOGGED)
                     .into_iter()
                     .map(|(k, v)| (k.to_string(), v))
                     .collect();

@@ -222,6 +222,15 @@ impl DecoderLosses {
             ("first_action", &self.first_action),
         ]
     }
+
+    /// The values of the terms named in `names`, in the order of [`Self::named`].
+    pub fn values(&self, names: &[&str]) -> Vec<(&'static str, f64)> {
+        self.named()
+            .into_iter()
+            .filter(|(name, _)| names.contains(name))
+            .map(|(name, v)| (name, v.double_value(&[])))
+            .collect()
+    }
 }
 
 impl VqVae {
