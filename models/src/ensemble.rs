@@ -213,18 +213,7 @@ pub fn train_ensemble(
         }
         None => EnsembleRecord {
             extra_heads: 0,
-            training: TrainingRecord {
-                dataset: dataset_name.into(),
-                dataset_digest: dataset_digest.into(),
-                steps: cfg.steps,
-                seed: cfg.seed,
-                batch_size: cfg.batch_size,
-                learning_rate: cfg.learning_rate,
-                final_losses: BTreeMap::new(),
-                tokens_per_second: 0.0,
-                wall_seconds: 0.0,
-                cpu_seconds: 0.0,
-            },
+            training: TrainingRecord::begun(dataset_name, dataset_digest, cfg, cfg.steps),
             validation: Vec::new(),
             validation_head0: BTreeMap::new(),
         },

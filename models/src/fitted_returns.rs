@@ -328,18 +328,13 @@ pub fn fit_returns(
         source: src.display().to_string(),
         source_digest,
         training: TrainingRecord {
-            dataset: dataset_name.into(),
-            dataset_digest: dataset_digest.into(),
-            steps: cfg.steps,
-            seed: cfg.seed,
-            batch_size: cfg.batch_size,
-            learning_rate: cfg.learning_rate,
             final_losses: last,
             tokens_per_second: (cfg.steps as usize * cfg.batch_size * data.shape.tokens_per_window)
                 as f64
                 / wall,
             wall_seconds: wall,
             cpu_seconds: cpu,
+            ..TrainingRecord::begun(dataset_name, dataset_digest, cfg, cfg.steps)
         },
         validation_before,
         validation_after,

@@ -287,16 +287,29 @@ impl Progress {
     ) -> TrainingRecord {
         let wall = self.began.elapsed().as_secs_f64();
         TrainingRecord {
-            dataset: dataset.into(),
-            dataset_digest: digest.into(),
-            steps: done,
-            seed: cfg.seed,
-            batch_size: cfg.batch_size,
-            learning_rate: cfg.learning_rate,
             final_losses: last.clone(),
             tokens_per_second: (done - self.start) as f64 * self.tokens_per_step / wall,
             wall_seconds: self.earlier_seconds + wall,
             cpu_seconds: self.earlier_cpu_seconds + (process_cpu_seconds() - self.began_cpu),
+            ..TrainingRecord::begun(dataset, digest, cfg, done)
+        }
+    }
+}
+
+impl TrainingRecord {
+    /// The record of a run of `cfg` on a dataset, before any time or loss is measured.
+    pub fn begun(dataset: &str, digest: &str, cfg: &TrainConfig, steps: u64) -> Self {
+        TrainingRecord {
+            dataset: dataset.into(),
+            dataset_digest: digest.into(),
+            steps,
+            seed: cfg.seed,
+            batch_size: cfg.batch_size,
+            learning_rate: cfg.learning_rate,
+            final_losses: BTreeMap::new(),
+            tokens_per_second: 0.0,
+            wall_seconds: 0.0,
+            cpu_seconds: 0.0,
         }
     }
 }
@@ -656,18 +669,7 @@ impl<'a> Run<'a> {
             step: 0,
             shape: manifest.shape,
             model: manifest.model.clone(),
-            record: TrainingRecord {
-                dataset: dataset.into(),
-                dataset_digest: digest.into(),
-                steps: 0,
-                seed: cfg.seed,
-                batch_size: cfg.batch_size,
-                learning_rate: cfg.learning_rate,
-                final_losses: BTreeMap::new(),
-                tokens_per_second: 0.0,
-                wall_seconds: 0.0,
-                cpu_seconds: 0.0,
-            },
+            record: TrainingRecord::begun(dataset, digest, cfg, 0),
             validation: None,
             restarted_codes: 0,
             vqvae_sha256: None,
