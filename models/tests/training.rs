@@ -76,30 +76,15 @@ fn dataset(dir: &Path) -> PathBuf {
     path
 }
 
-/// A model small enough that a step costs a few milliseconds, checkpointed every `every` steps.
-fn vqvae_args(data: &Path, out: &Path, steps: u64, every: u64) -> Vec<String> {
+/// An `lmap-train COMMAND` invocation on `data` with the tests' small settings (batch 32, lr
+/// 1e-3, seed 3, quiet) and the command's own flags.
+fn train_args(command: &str, data: &Path, flags: &[(&str, String)]) -> Vec<String> {
     let mut a: Vec<String> = [
-        "vqvae",
-        "--env",
-        ENV,
-        "--width",
-        "32",
-        "--heads",
-        "2",
-        "--layers",
-        "1",
-        "--codebook-size",
-        "16",
-        "--code-dim",
-        "8",
+        command,
         "--batch-size",
         "32",
         "--lr",
         "1e-3",
-        "--eval-every",
-        "10",
-        "--val-fraction",
-        "0.1",
         "--seed",
         "3",
         "--quiet",
@@ -107,32 +92,42 @@ fn vqvae_args(data: &Path, out: &Path, steps: u64, every: u64) -> Vec<String> {
     .map(String::from)
     .to_vec();
     a.extend(["--data".into(), data.display().to_string()]);
-    a.extend(["--out".into(), out.display().to_string()]);
-    a.extend(["--steps".into(), steps.to_string()]);
-    a.extend(["--checkpoint-every".into(), every.to_string()]);
+    for (flag, value) in flags {
+        a.extend([format!("--{flag}"), value.clone()]);
+    }
     a
 }
 
+fn path(p: &Path) -> String {
+    p.display().to_string()
+}
+
+/// A model small enough that a step costs a few milliseconds, checkpointed every `every` steps.
+fn vqvae_args(data: &Path, out: &Path, steps: u64, every: u64) -> Vec<String> {
+    let flags = [
+        ("env", ENV.into()),
+        ("width", "32".into()),
+        ("heads", "2".into()),
+        ("layers", "1".into()),
+        ("codebook-size", "16".into()),
+        ("code-dim", "8".into()),
+        ("eval-every", "10".into()),
+        ("val-fraction", "0.1".into()),
+        ("out", path(out)),
+        ("steps", steps.to_string()),
+        ("checkpoint-every", every.to_string()),
+    ];
+    train_args("vqvae", data, &flags)
+}
+
 fn prior_args(data: &Path, ckpt: &Path, steps: u64, every: u64) -> Vec<String> {
-    let mut a: Vec<String> = [
-        "prior",
-        "--batch-size",
-        "32",
-        "--lr",
-        "1e-3",
-        "--eval-every",
-        "10",
-        "--seed",
-        "3",
-        "--quiet",
-    ]
-    .map(String::from)
-    .to_vec();
-    a.extend(["--data".into(), data.display().to_string()]);
-    a.extend(["--ckpt".into(), ckpt.display().to_string()]);
-    a.extend(["--steps".into(), steps.to_string()]);
-    a.extend(["--checkpoint-every".into(), every.to_string()]);
-    a
+    let flags = [
+        ("ckpt", path(ckpt)),
+        ("eval-every", "10".into()),
+        ("steps", steps.to_string()),
+        ("checkpoint-every", every.to_string()),
+    ];
+    train_args("prior", data, &flags)
 }
 
 fn strs(v: &[String]) -> Vec<&str> {
@@ -678,23 +673,12 @@ fn the_split_holds_out_whole_trajectories_and_batches_never_draw_from_them() {
 }
 
 fn ensemble_args(data: &Path, ckpt: &Path, heads: usize, steps: u64) -> Vec<String> {
-    let mut a: Vec<String> = [
-        "ensemble",
-        "--batch-size",
-        "32",
-        "--lr",
-        "1e-3",
-        "--seed",
-        "3",
-        "--quiet",
-    ]
-    .map(String::from)
-    .to_vec();
-    a.extend(["--data".into(), data.display().to_string()]);
-    a.extend(["--ckpt".into(), ckpt.display().to_string()]);
-    a.extend(["--heads".into(), heads.to_string()]);
-    a.extend(["--steps".into(), steps.to_string()]);
-    a
+    let flags = [
+        ("ckpt", path(ckpt)),
+        ("heads", heads.to_string()),
+        ("steps", steps.to_string()),
+    ];
+    train_args("ensemble", data, &flags)
 }
 
 /// The tensors of a VarStore whose names start with `prefix`, by name.
@@ -822,26 +806,14 @@ fn a_decoder_ensemble_shares_the_codebook_resumes_head_by_head_and_serves_its_sp
 /// `lmap-train inspect DIR | head`: the reader leaves before the output ends, and the tool ends as
 /// Unix tools do (by SIGPIPE), not with a panic.
 fn fit_args(data: &Path, ckpt: &Path, out: &Path, expectile: &str, warmup: &str) -> Vec<String> {
-    let mut a: Vec<String> = [
-        "fit-returns",
-        "--batch-size",
-        "32",
-        "--lr",
-        "1e-3",
-        "--seed",
-        "3",
-        "--steps",
-        "40",
-        "--quiet",
-    ]
-    .map(String::from)
-    .to_vec();
-    a.extend(["--data".into(), data.display().to_string()]);
-    a.extend(["--ckpt".into(), ckpt.display().to_string()]);
-    a.extend(["--out".into(), out.display().to_string()]);
-    a.extend(["--expectile".into(), expectile.into()]);
-    a.extend(["--warmup-steps".into(), warmup.into()]);
-    a
+    let flags = [
+        ("ckpt", path(ckpt)),
+        ("steps", "40".into()),
+        ("out", path(out)),
+        ("expectile", expectile.into()),
+        ("warmup-steps", warmup.into()),
+    ];
+    train_args("fit-returns", data, &flags)
 }
 
 #[test]
