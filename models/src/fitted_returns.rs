@@ -68,12 +68,13 @@ pub struct FittedReturnsRecord {
     pub source: String,
     pub source_digest: String,
     pub training: TrainingRecord,
-    /// Decoder losses on the VQ-VAE's validation windows against the data's own (Monte Carlo)
+    /// Decoder losses on the VQ-VAE's validation windows (its training windows if it held none
+    /// out) against the data's own (Monte Carlo)
     /// targets, before and after: what the refit cost the reconstruction, and how far it moved
     /// the returns (`returns`, by design no longer the Monte Carlo ones).
     pub validation_before: BTreeMap<String, f64>,
     pub validation_after: BTreeMap<String, f64>,
-    /// Mean over the validation windows of the bootstrapped target minus the Monte Carlo return
+    /// Mean over the same windows of the bootstrapped target minus the Monte Carlo return
     /// of token 0, in the return's raw units: what the data's better continuations add.
     pub mean_target_lift: f64,
 }
@@ -206,6 +207,13 @@ pub fn fit_returns(
         .as_ref()
         .map_or((0.0, cfg.seed), |v| (v.split.fraction, v.split.seed));
     let split = data.split(fraction, split_seed)?;
+    // What the record's validation and lift are measured on: the held-out windows, or the
+    // training windows when the source held none out.
+    let measured = if split.validation.is_empty() {
+        &split.train
+    } else {
+        &split.validation
+    };
     // The bootstrapped targets are fitted by their mean (the expectile is the value's).
     let loss_cfg = VqLossConfig {
         return_expectile: 0.5,
@@ -214,7 +222,7 @@ pub fn fit_returns(
     let discount_l = (manifest.env.discount as f64).powi(manifest.shape.macro_len as i32);
     let model: &VqVae = &ckpt.vqvae;
     let eval_mc = |model: &VqVae| {
-        mean_over_windows(data, &split.validation, Device::Cpu, |tokens, terminal| {
+        mean_over_windows(data, measured, Device::Cpu, |tokens, terminal| {
             let zq = model.codebook.lookup(&model.codes(tokens, terminal));
             let start = model.start_states(tokens);
             model
@@ -305,14 +313,9 @@ pub fn fit_returns(
     let cpu = process_cpu_seconds() - began_cpu;
     let validation_after = eval_mc(model);
     let lift = {
-        let windows = if split.validation.is_empty() {
-            &split.train
-        } else {
-            &split.validation
-        };
         let sums = tch::no_grad(|| {
             let mut sum = 0f64;
-            for chunk in windows.chunks(1024) {
+            for chunk in measured.chunks(1024) {
                 let (tokens, _) = batch_tensors(data, chunk, Device::Cpu);
                 let y = bootstrapped_targets(data, chunk, &tokens, &target, discount_l);
                 sum += (y.select(-1, 0).select(1, 0) - tokens.select(-1, 0).select(1, 0))
@@ -321,7 +324,7 @@ pub fn fit_returns(
             }
             sum
         });
-        sums / windows.len().max(1) as f64 * manifest.normalization.return_std as f64
+        sums / measured.len().max(1) as f64 * manifest.normalization.return_std as f64
     };
     manifest.fitted_returns = Some(FittedReturnsRecord {
         fit: fit.clone(),

@@ -870,6 +870,30 @@ fn refitted_returns_change_only_the_decoder_into_a_new_checkpoint_that_names_its
 }
 
 #[test]
+fn a_refit_of_a_source_without_a_validation_split_is_measured_on_its_training_windows() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path());
+    let dir = tmp.path().join("ckpt");
+    let mut vqvae = vqvae_args(&data, &dir, 20, 10);
+    let i = vqvae.iter().position(|a| a == "--val-fraction").unwrap();
+    vqvae[i + 1] = "0".into();
+    complete(&vqvae, &prior_args(&data, &dir, 20, 10), &dir);
+    let out = tmp.path().join("fitted");
+    ok(&strs(&fit_args(&data, &dir, &out, "0.9", "10")));
+    let record = Checkpoint::load(&out, Device::Cpu)
+        .unwrap()
+        .manifest
+        .fitted_returns
+        .unwrap();
+    for losses in [&record.validation_before, &record.validation_after] {
+        assert!(
+            losses["returns"].is_finite() && losses["returns"] > 0.0,
+            "{losses:?}"
+        );
+    }
+}
+
+#[test]
 fn inspect_into_a_pipe_whose_reader_left_ends_quietly() {
     use std::os::unix::process::ExitStatusExt;
     let zoo = Path::new(env!("CARGO_MANIFEST_DIR")).join("zoo/hopper-mod");
