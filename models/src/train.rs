@@ -806,9 +806,19 @@ impl<'a> Run<'a> {
         self.meta.step
     }
 
-    /// The state is newer than the manifest (a checkpoint killed before its manifest).
-    fn ahead(&self) -> bool {
-        self.meta.step > 0 && self.committed != Some(self.meta.step)
+    /// Commits a state that is newer than the manifest (a checkpoint killed before its manifest
+    /// was written), saying so.
+    fn commit_if_ahead(&mut self, vs: &nn::VarStore, opt: &AdamW) -> Result<(), ModelError> {
+        if self.meta.step == 0 || self.committed == Some(self.meta.step) {
+            return Ok(());
+        }
+        eprintln!(
+            "note: {} is at step {}, newer than {MANIFEST_FILE} (a checkpoint was interrupted): \
+             committing it",
+            relative(self.dir, &state_path(self.dir, self.phase)),
+            self.start()
+        );
+        self.commit(vs, opt)
     }
 
     /// The split this run must hold out: a resumed run's own, else `inherited` (the prior
@@ -1044,15 +1054,7 @@ pub fn train_vqvae(
     let (fraction, split_seed) = run.resolve_split(cfg.val_fraction, cfg.seed, None)?;
     let split = data.split(fraction, split_seed)?;
     run.init_validation(&split, fraction, split_seed, "total", cfg.eval_every);
-    if run.ahead() {
-        eprintln!(
-            "note: {} is at step {}, newer than {MANIFEST_FILE} (a checkpoint was interrupted): \
-             committing it",
-            relative(dir, &state_path(dir, "vqvae")),
-            run.start()
-        );
-        run.commit(&vs, &opt)?;
-    }
+    run.commit_if_ahead(&vs, &opt)?;
     let start = run.start();
     let loss_cfg = run.manifest.loss.clone();
     let bar = progress_bar(cfg, start, "vqvae");
@@ -1229,15 +1231,7 @@ pub fn train_prior(
         "cross_entropy",
         cfg.eval_every,
     );
-    if run.ahead() {
-        eprintln!(
-            "note: {} is at step {}, newer than {MANIFEST_FILE} (a checkpoint was interrupted): \
-             committing it",
-            relative(dir, &state_path(dir, "prior")),
-            run.start()
-        );
-        run.commit(&vs, &opt)?;
-    }
+    run.commit_if_ahead(&vs, &opt)?;
     let (codes, states) = encode_windows(&vqvae, data);
     let pick = |windows: &[usize]| {
         let idx: Vec<i64> = windows.iter().map(|&w| w as i64).collect();
