@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Train, export and evaluate the baseline runs one at a time (one core), skipping finished ones.
+# Train, export and evaluate the baseline runs one at a time (one core), skipping finished ones
+# (a run evaluated after its training is not evaluated again).
 # Usage: bash baselines/run_queue.sh DATASET_NAME "algo:seed:budget ..."   (from the repository root)
 #   budget: gradient steps, a wall-clock "NNNs" (train_d3rlpy.py --wall-seconds) or CPU seconds "NNNcpu"
 #   (--cpu-seconds: equal compute that does not depend on the other jobs; lmap's manifest records cpu_seconds)
@@ -38,6 +39,11 @@ for item in $1; do
   fi
   cp "$run/policy.npz" "$pol/$name.npz"
   cp "$run/train.json" "$pol/$name.train.json"
+  if [ -f "runs/baselines/eval/$ds/$name/results.json" ] && [ "runs/baselines/eval/$ds/$name/results.json" -nt "$run/train.json" ]; then
+    echo "$(date -u +%T) $ds $name: evaluated already"
+    exec 9>&-
+    continue
+  fi
   echo "$(date -u +%T) eval $ds $name"
   mkdir -p "runs/baselines/eval/$ds"
   .venv/bin/python -m lmap_client.evaluate --env "$env" --episodes 20 --workers 1 --seed 1000 \

@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# One row of the quality table, end to end: three lmap training seeds (each trained, then evaluated),
+# then BC, IQL and CQL at 3 seeds each for the equal-compute budget. Every item is resumable or
+# skipped when done, and held by a lock while it runs, so two workers (one per core) share a row:
+#   setsid nohup bash scripts/row_queue.sh walker2d-high-medium 12000 8000 3000cpu >> runs/logs/row-A.log 2>&1 &
+#   setsid nohup bash scripts/row_queue.sh walker2d-high-medium 12000 8000 3000cpu >> runs/logs/row-B.log 2>&1 &
+# Arguments: DATASET (data/DATASET.hdf5), the lmap recipe's VQ-VAE and prior steps, and the baselines'
+# budget as baselines/run_queue.sh takes it (NNNcpu: the CPU seconds one lmap seed took, from its
+# manifest's cpu_seconds). Optional 5th argument: the seeds (default "0 1 2").
+# Training and baselines run at the lowest priority: their budgets are steps and CPU seconds, which
+# other jobs do not change. An evaluation runs at normal priority: its 100 ms budget is wall-clock.
+# Results: runs/lmap/DATASET-sS (checkpoints), runs/eval/DATASET-sS (scripts/eval_lmap.py's rows),
+# runs/baselines/DATASET and baselines/policies/DATASET (baselines/run_queue.sh).
+set -euo pipefail
+[ $# -ge 4 ] || { echo "usage: $0 DATASET VQVAE_STEPS PRIOR_STEPS BASELINE_BUDGET [\"SEEDS\"]" >&2; exit 2; }
+ds=$1 vq=$2 prior=$3 budget=$4 seeds=${5:-0 1 2}
+[ -f "data/$ds.hdf5" ] || { echo "data/$ds.hdf5 is missing (its rebuild command is in docs/results.md)" >&2; exit 2; }
+echo 19 > /proc/self/autogroup 2>/dev/null || true
+renice -n 19 $$ > /dev/null
+
+done_eval() { # all three rows of scripts/eval_lmap.py are written
+  for row in defaults official nosearch; do [ -f "$1/$row/results.json" ] || return 1; done
+}
+
+for seed in $seeds; do
+  ckpt=runs/lmap/$ds-s$seed
+  out=runs/eval/$ds-s$seed
+  mkdir -p "$ckpt"
+  exec 9>"$ckpt/.row.lock"
+  if ! flock -n 9; then
+    echo "$(date -u +%T) skip lmap $ds seed $seed: another worker holds it"
+    continue
+  fi
+  bash scripts/train_queue.sh "$ds:$seed:$vq:$prior"
+  if done_eval "$out"; then
+    echo "$(date -u +%T) lmap $ds seed $seed: evaluated already ($out)"
+  else
+    echo "$(date -u +%T) eval lmap $ds seed $seed -> $out"
+    # Back to normal priority (the shell's own autogroup is at the lowest).
+    setsid -w nice -n -19 .venv/bin/python scripts/eval_lmap.py --checkpoint "$ckpt" --workers 1 --out "$out" \
+      > "$ckpt/eval.log" 2>&1
+    cat "$out"/*.txt
+  fi
+  exec 9>&-
+done
+
+items=""
+for seed in $seeds; do
+  for algo in bc iql cql; do items="$items $algo:$seed:$budget"; done
+done
+bash baselines/run_queue.sh "$ds" "$items"
+echo "$(date -u +%T) row $ds done: python baselines/summarize.py $ds; the lmap rows in runs/eval/$ds-s*"
