@@ -12,11 +12,17 @@ still ends at the last step); train.json records the budget, the calibration and
 ``--cpu-seconds S`` does the same with the calibration timed in this process's CPU seconds: the budget then
 does not depend on what else the machine runs (compare lmap's ``cpu_seconds`` in its manifest).
 
+Resumable: every --save-interval epochs the run writes a resume point (``resume.json`` naming
+``resume-<step>.d3``: parameters, optimizer and learning-rate schedule states, the steps, the calibration and
+the CPU and wall seconds so far). The same command on the same --out continues from it, with the same steps
+and schedule; the batch sampler is reseeded at the resumed step, so a resumed run is not bitwise the
+uninterrupted one. The seconds a killed run spent past its last resume point are not counted.
+
 Writes into --out:
   model.d3        the full d3rlpy model (config + parameters + optimizer state), d3rlpy's ``load_learnable``
   policy.npz      the actor exported to ``lmap_client.policy.ActorPolicy`` layout (verified, see export.py)
   train.json      wall time, steps, steps/s, hyperparameters, final epoch losses, export check
-  logs/           d3rlpy's per-epoch CSV metrics and periodic checkpoints (model_<step>.d3)
+  logs/           d3rlpy's per-epoch CSV metrics
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ torch.set_num_interop_threads(1)
 import d3rlpy  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from d3rlpy.algos.utility import build_scalers_with_transition_picker  # noqa: E402
 from export import export_actor  # noqa: E402
 
 BATCH_SIZE = 256
@@ -120,6 +127,48 @@ def steps_for_budget(args: argparse.Namespace, dataset: d3rlpy.dataset.MDPDatase
                                            "clock": clock.__name__, "cpu_share": round(cpu_share, 3)}
 
 
+RESUME = "resume.json"
+
+
+def load_resume(args: argparse.Namespace, out: Path) -> dict | None:
+    """The run's resume point in ``out``, if any, checked against this command's settings."""
+    path = out / RESUME
+    if not path.exists():
+        return None
+    state = json.loads(path.read_text())
+    asked = {"algo": args.algo, "seed": args.seed, "data": os.path.basename(args.data),
+             "steps_per_epoch": args.steps_per_epoch, "budget": budget_of(args)}
+    for key, value in asked.items():
+        if state[key] != value:
+            raise SystemExit(f"{key}: {value!r}, but the run in {out} was started with {state[key]!r} "
+                             f"({path}); give the same settings or a new --out")
+    return state
+
+
+def budget_of(args: argparse.Namespace) -> dict:
+    """The budget as asked (a budget in seconds is turned into steps once, at the start)."""
+    if args.wall_seconds is not None:
+        return {"wall_seconds": args.wall_seconds}
+    if args.cpu_seconds is not None:
+        return {"cpu_seconds": args.cpu_seconds}
+    return {"steps": args.steps}
+
+
+def save_resume(algo, out: Path, state: dict) -> None:
+    """Writes a resume point: the weights under a name of their own step, then the record naming them, so a
+    kill at any moment leaves a record whose file exists; then drops the older weights."""
+    name = f"resume-{state['step']}.d3"
+    tmp = out / (name + ".tmp")
+    algo.save_model(str(tmp))
+    os.replace(tmp, out / name)
+    record = out / (RESUME + ".tmp")
+    record.write_text(json.dumps({**state, "model": name}))
+    os.replace(record, out / RESUME)
+    for old in out.glob("resume-*.d3"):
+        if old.name != name:
+            old.unlink()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algo", required=True, choices=["bc", "iql", "cql"])
@@ -132,7 +181,7 @@ def main() -> int:
     budget.add_argument("--cpu-seconds", type=float,
                         help="train for about this many CPU seconds instead (the calibration timed in CPU time)")
     ap.add_argument("--steps-per-epoch", type=int, default=1000)
-    ap.add_argument("--save-interval", type=int, default=10, help="checkpoint every this many epochs")
+    ap.add_argument("--save-interval", type=int, default=10, help="write a resume point every this many epochs")
     ap.add_argument("--out", required=True)
     ap.add_argument("--device", default="cpu:0")
     args = ap.parse_args()
@@ -147,37 +196,60 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
     dataset, obs = load_dataset(args.data)
-    calibration = None
-    budget_s, clock = (args.wall_seconds, time.time) if args.wall_seconds is not None else (args.cpu_seconds,
-                                                                                             time.process_time)
-    if budget_s is not None:
-        args.steps, calibration = steps_for_budget(args, dataset, out, budget_s, clock)
-        print(f"[{args.algo} s{args.seed}] {budget_s:.0f} s ({clock.__name__}) at {calibration['steps_per_s']:.1f} "
-              f"steps/s: {args.steps} steps", flush=True)
+    state = load_resume(args, out)
+    if state is not None:
+        args.steps, calibration, start = state["steps"], state["calibration"], state["step"]
+        print(f"[{args.algo} s{args.seed}] resuming at step {start}/{args.steps} ({out / state['model']})",
+              flush=True)
+    else:
+        calibration, start = None, 0
+        budget_s, clock = ((args.wall_seconds, time.time) if args.wall_seconds is not None
+                           else (args.cpu_seconds, time.process_time))
+        if budget_s is not None:
+            args.steps, calibration = steps_for_budget(args, dataset, out, budget_s, clock)
+            print(f"[{args.algo} s{args.seed}] {budget_s:.0f} s ({clock.__name__}) at "
+                  f"{calibration['steps_per_s']:.1f} steps/s: {args.steps} steps", flush=True)
     d3rlpy.seed(args.seed)
     algo = make_algo(args.algo, args.steps, args.device)
-
     history = []
+    earlier_wall = earlier_cpu = 0.0
+    if state is not None:
+        build_scalers_with_transition_picker(algo, dataset)
+        algo.build_with_dataset(dataset)
+        algo.load_model(str(out / state["model"]))
+        algo.set_grad_step(start)
+        history, earlier_wall, earlier_cpu = state["history"], state["train_wall_s"], state["train_cpu_s"]
+        d3rlpy.seed(args.seed + start)  # a fresh sampler for the steps still to come
+
     t_fit, cpu_fit = time.time(), time.process_time()
     fitter = algo.fitter(
         dataset,
-        n_steps=args.steps,
+        n_steps=args.steps - start,
         n_steps_per_epoch=args.steps_per_epoch,
         experiment_name="logs",
         with_timestamp=False,
         logger_adapter=d3rlpy.logging.FileAdapterFactory(root_dir=str(out)),
         show_progress=False,
-        save_interval=args.save_interval,
+        save_interval=10**9,  # the resume points below are the checkpoints
     )
     for epoch, metrics in fitter:
-        done = epoch * args.steps_per_epoch
-        el = time.time() - t_fit
-        history.append({"epoch": epoch, "step": done, "elapsed_s": round(el, 1),
+        done = start + epoch * args.steps_per_epoch
+        el = earlier_wall + time.time() - t_fit
+        history.append({"epoch": done // args.steps_per_epoch, "step": done, "elapsed_s": round(el, 1),
                         **{k: float(v) for k, v in metrics.items()}})
         losses = {k: round(float(v), 4) for k, v in metrics.items() if k.endswith("loss") or k in ("temp", "alpha")}
-        print(f"[{args.algo} s{args.seed}] step {done}/{args.steps} {done / el:.1f} steps/s {losses}", flush=True)
+        print(f"[{args.algo} s{args.seed}] step {done}/{args.steps} {(done - start) / (time.time() - t_fit):.1f} "
+              f"steps/s {losses}", flush=True)
         (out / "progress.json").write_text(json.dumps(history[-1]))
-    train_wall, train_cpu = time.time() - t_fit, time.process_time() - cpu_fit
+        if epoch % args.save_interval == 0 and done < args.steps:
+            save_resume(algo, out, {
+                "algo": args.algo, "seed": args.seed, "data": os.path.basename(args.data),
+                "steps_per_epoch": args.steps_per_epoch, "budget": budget_of(args), "steps": args.steps,
+                "calibration": calibration, "step": done, "history": history,
+                "train_wall_s": el, "train_cpu_s": earlier_cpu + time.process_time() - cpu_fit,
+            })
+    train_wall = earlier_wall + time.time() - t_fit
+    train_cpu = earlier_cpu + time.process_time() - cpu_fit
 
     algo.save(str(out / "model.d3"))
     meta = {"source": "d3rlpy", "algo": args.algo, "seed": args.seed, "steps": args.steps,
@@ -201,8 +273,11 @@ def main() -> int:
         "wall_budget_s": args.wall_seconds,
         "cpu_budget_s": args.cpu_seconds,
         "calibration": calibration,
+        "resumed_from_step": start or None,
     }
     (out / "train.json").write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+    for done in [out / RESUME, *out.glob("resume-*.d3")]:
+        done.unlink()
     print(json.dumps({k: record[k] for k in ("algo", "seed", "steps", "train_wall_s", "steps_per_s",
                                              "final_epoch_metrics", "export_check")}), flush=True)
     return 0
