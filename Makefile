@@ -1,5 +1,5 @@
 # The two commands of the README: `make demo` and `make test`. Everything else is a helper.
-.PHONY: setup setup-train setup-test demo test lint clippy rust-test py-test bench
+.PHONY: setup setup-train setup-test demo test lint clippy rust-test py-test bench baselines-test
 
 PY := .venv/bin/python
 
@@ -46,6 +46,11 @@ clippy:
 # The Python suite and the end-to-end tests (they start the real server binary built above).
 py-test:
 	$(PY) -m pytest -q client-py/tests tests
+
+# The d3rlpy baselines' own tests, in their own venv (python3 -m venv .venv-baselines &&
+# .venv-baselines/bin/pip install -r baselines/requirements.txt); not part of `make test`.
+baselines-test:
+	.venv-baselines/bin/python -m pytest -q baselines/tests
 
 bench:
 	cargo bench -p lmap-models --bench models

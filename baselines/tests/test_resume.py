@@ -1,25 +1,23 @@
 """baselines/train_d3rlpy.py resumes a killed run from its last resume point, with the same steps.
 
-Needs the baselines' own venv (`python3 -m venv .venv-baselines && .venv-baselines/bin/pip install -r
-baselines/requirements.txt`, see baselines/README.md); skipped where it is not installed.
+Runs in the baselines' own venv, not in `make test` (d3rlpy's PyPI torch wheel is a CUDA build of several
+GB, which the test command does not install): `make baselines-test` (see baselines/README.md).
 """
 
 from __future__ import annotations
 
 import json
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import h5py
 import numpy as np
-import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-PYTHON = ROOT / ".venv-baselines/bin/python"
+ROOT = Path(__file__).resolve().parents[2]
+PYTHON = Path(sys.executable)
 TRAIN = ROOT / "baselines/train_d3rlpy.py"
-
-pytestmark = pytest.mark.skipif(not PYTHON.exists(), reason="the baselines venv (.venv-baselines) is not installed")
 
 
 def tiny_dataset(path: Path) -> Path:
