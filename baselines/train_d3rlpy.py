@@ -130,28 +130,30 @@ def steps_for_budget(args: argparse.Namespace, dataset: d3rlpy.dataset.MDPDatase
 RESUME = "resume.json"
 
 
-def load_resume(args: argparse.Namespace, out: Path) -> dict | None:
-    """The run's resume point in ``out``, if any, checked against this command's settings."""
+def load_resume(settings: dict, out: Path) -> dict | None:
+    """The run's resume point in ``out``, if any, checked against this command's ``run_settings``."""
     path = out / RESUME
     if not path.exists():
         return None
     state = json.loads(path.read_text())
-    asked = {"algo": args.algo, "seed": args.seed, "data": os.path.basename(args.data),
-             "steps_per_epoch": args.steps_per_epoch, "budget": budget_of(args)}
-    for key, value in asked.items():
+    for key, value in settings.items():
         if state[key] != value:
             raise SystemExit(f"{key}: {value!r}, but the run in {out} was started with {state[key]!r} "
                              f"({path}); give the same settings or a new --out")
     return state
 
 
-def budget_of(args: argparse.Namespace) -> dict:
-    """The budget as asked (a budget in seconds is turned into steps once, at the start)."""
+def run_settings(args: argparse.Namespace) -> dict:
+    """What a resumed run must share with the run it continues; the budget as asked (a budget in seconds
+    is turned into steps once, at the start)."""
     if args.wall_seconds is not None:
-        return {"wall_seconds": args.wall_seconds}
-    if args.cpu_seconds is not None:
-        return {"cpu_seconds": args.cpu_seconds}
-    return {"steps": args.steps}
+        budget = {"wall_seconds": args.wall_seconds}
+    elif args.cpu_seconds is not None:
+        budget = {"cpu_seconds": args.cpu_seconds}
+    else:
+        budget = {"steps": args.steps}
+    return {"algo": args.algo, "seed": args.seed, "data": os.path.basename(args.data),
+            "steps_per_epoch": args.steps_per_epoch, "budget": budget}
 
 
 def save_resume(algo, out: Path, state: dict) -> None:
@@ -196,7 +198,8 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
     dataset, obs = load_dataset(args.data)
-    state = load_resume(args, out)
+    settings = run_settings(args)
+    state = load_resume(settings, out)
     if state is not None:
         args.steps, calibration, start = state["steps"], state["calibration"], state["step"]
         print(f"[{args.algo} s{args.seed}] resuming at step {start}/{args.steps} ({out / state['model']})",
@@ -243,9 +246,7 @@ def main() -> int:
         (out / "progress.json").write_text(json.dumps(history[-1]))
         if epoch % args.save_interval == 0 and done < args.steps:
             save_resume(algo, out, {
-                "algo": args.algo, "seed": args.seed, "data": os.path.basename(args.data),
-                "steps_per_epoch": args.steps_per_epoch, "budget": budget_of(args), "steps": args.steps,
-                "calibration": calibration, "step": done, "history": history,
+                **settings, "steps": args.steps, "calibration": calibration, "step": done, "history": history,
                 "train_wall_s": el, "train_cpu_s": earlier_cpu + time.process_time() - cpu_fit,
             })
     train_wall = earlier_wall + time.time() - t_fit
@@ -276,8 +277,8 @@ def main() -> int:
         "resumed_from_step": start or None,
     }
     (out / "train.json").write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
-    for done in [out / RESUME, *out.glob("resume-*.d3")]:
-        done.unlink()
+    for finished in [out / RESUME, *out.glob("resume-*.d3")]:
+        finished.unlink()
     print(json.dumps({k: record[k] for k in ("algo", "seed", "steps", "train_wall_s", "steps_per_s",
                                              "final_epoch_metrics", "export_check")}), flush=True)
     return 0
