@@ -38,6 +38,7 @@ fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
     let budget = if quick { 0.2 } else { 1.0 };
     lmap_models::set_threads(1);
+    lmap_models::retain_freed_memory();
     tch::manual_seed(0);
     println!("lmap-models benchmark, 1 intra-op thread, fp32, hopper shapes (O=11, A=3, L=3)");
     for preset in ["cpu", "paper"] {
@@ -92,6 +93,43 @@ fn main() {
         println!(
             "training (batch {batch} windows × 2 tokens): vqvae {:.0} tokens/s ({:.1} ms/step), prior {:.0} tokens/s ({:.1} ms/step)",
             tok / vq_step, vq_step * 1e3, tok / prior_step, prior_step * 1e3
+        );
+
+        // The two training kernels lmap writes itself, each beside libtorch's own on the same
+        // shapes (the step's dropout masks and attention; `transformer::dropout` says why).
+        let heads = model.heads as i64;
+        let activations = Tensor::randn([batch, 2, model.width as i64], (Kind::Float, Device::Cpu));
+        let p = model.dropout;
+        let mask_torch = time_it(budget, || {
+            let _ = activations.dropout(p, true);
+        });
+        let mask_ours = time_it(budget, || {
+            let _ = lmap_models::transformer::dropout(&activations, p, true);
+        });
+        let qkv = || {
+            Tensor::randn(
+                [batch, heads, 2, model.width as i64 / heads],
+                (Kind::Float, Device::Cpu),
+            )
+            .set_requires_grad(true)
+        };
+        let (q, key, v) = (qkv(), qkv(), qkv());
+        let attention_torch = time_it(budget, || {
+            Tensor::scaled_dot_product_attention::<Tensor>(
+                &q, &key, &v, None, p, true, None, false,
+            )
+            .sum(Kind::Float)
+            .backward();
+        });
+        let attention_ours = time_it(budget, || {
+            lmap_models::transformer::causal_attention(&q, &key, &v, p, true)
+                .sum(Kind::Float)
+                .backward();
+        });
+        println!(
+            "training kernels, libtorch's / lmap's: dropout {:.0} / {:.0} µs ({:.1}×), attention with dropout, forward and backward {:.0} / {:.0} µs ({:.1}×)",
+            mask_torch * 1e6, mask_ours * 1e6, mask_torch / mask_ours,
+            attention_torch * 1e6, attention_ours * 1e6, attention_torch / attention_ours
         );
 
         let ckpt = Checkpoint {

@@ -48,3 +48,19 @@ pub enum ModelError {
 pub fn set_threads(n: usize) {
     tch::set_num_threads(n.max(1) as i32);
 }
+
+/// Keeps freed memory in the process instead of handing it back to the kernel. A training step
+/// allocates and frees about a hundred megabytes of temporaries; glibc's default trims the heap
+/// top and maps large blocks afresh, so every step faulted its pages in again (page faults and
+/// zeroing were about 4% of a VQ-VAE step; with this the step took 6% less time on an AMD EPYC).
+/// The cost is that the process holds its peak heap. Called by the trainer and its benchmark.
+pub fn retain_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets the allocator's parameters (under its own lock).
+    unsafe {
+        // Blocks below 32 MiB (glibc's largest threshold) come from the heap, and the heap's top
+        // is trimmed only once 1 GiB lies free.
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}

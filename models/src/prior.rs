@@ -4,7 +4,7 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use crate::config::{ModelConfig, TokenShape};
-use crate::transformer::{layer_norm, linear, positions, Stack};
+use crate::transformer::{dropout, layer_norm, linear, positions, Stack};
 
 #[derive(Debug)]
 pub struct Prior {
@@ -64,8 +64,11 @@ impl Prior {
             _ => start,
         };
         let t = seq.size()[1];
-        let h = (seq + self.pos_emb.narrow(0, 0, t) + self.state_emb.forward(state).unsqueeze(1))
-            .dropout(self.config.dropout, train);
+        let h = dropout(
+            &(seq + self.pos_emb.narrow(0, 0, t) + self.state_emb.forward(state).unsqueeze(1)),
+            self.config.dropout,
+            train,
+        );
         self.head
             .forward(&self.ln.forward(&self.blocks.forward(&h, train)))
     }

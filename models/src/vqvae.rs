@@ -4,7 +4,7 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use crate::config::{ModelConfig, TokenShape};
-use crate::transformer::{layer_norm, linear, positions, Stack};
+use crate::transformer::{dropout, layer_norm, linear, positions, Stack};
 
 /// Which norm the alignment term ‖ze(x_mask) − ze(x)‖ uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -290,8 +290,11 @@ impl VqVae {
     /// Encoder: [B, T, input_dim] → ze [B, T, code_dim] (causal: ze_t depends on tokens ≤ t).
     pub fn encode(&self, input: &Tensor, train: bool) -> Tensor {
         let t = input.size()[1];
-        let h = (self.embed.forward(input) + self.enc_pos.narrow(0, 0, t))
-            .dropout(self.config.dropout, train);
+        let h = dropout(
+            &(self.embed.forward(input) + self.enc_pos.narrow(0, 0, t)),
+            self.config.dropout,
+            train,
+        );
         self.cast.forward(&self.encoder.forward(&h, train))
     }
 

@@ -554,6 +554,7 @@ fn main() -> Result<()> {
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let cli = Cli::parse();
     lmap_models::set_threads(cli.threads);
+    lmap_models::retain_freed_memory();
     match cli.command {
         Command::CheckDataset { path, env, every } => check_dataset(&path, env, every),
         Command::ImportOfficial(a) => import_official(a)?,
