@@ -132,18 +132,28 @@ impl AdamW {
     }
 
     /// Clips the global gradient norm and takes one step; returns the norm before clipping.
+    /// Decoupled weight decay on 2-D weights; the moments move in place (one operation each,
+    /// about half the operations of writing the formulas out: a step of small tensors is
+    /// dominated by the operations' fixed cost).
     pub fn clip_and_step(&mut self, cfg: &TrainConfig) -> f64 {
         tch::no_grad(|| {
             let grads: Vec<Tensor> = self.params.iter().map(|p| p.grad()).collect();
-            let norm = grads
+            let squares: Vec<Tensor> = grads
                 .iter()
                 .filter(|g| g.defined())
-                .map(|g| g.square().sum(Kind::Float))
-                .fold(Tensor::zeros([], (Kind::Float, Device::Cpu)), |a, b| {
-                    a + b.to_device(Device::Cpu)
+                .map(|g| {
+                    let flat = g.reshape([-1]);
+                    flat.dot(&flat)
                 })
-                .sqrt()
-                .double_value(&[]);
+                .collect();
+            let norm = if squares.is_empty() {
+                0.0
+            } else {
+                Tensor::stack(&squares, 0)
+                    .sum(Kind::Float)
+                    .sqrt()
+                    .double_value(&[])
+            };
             let scale = if norm > cfg.grad_clip {
                 cfg.grad_clip / (norm + 1e-6)
             } else {
@@ -151,23 +161,28 @@ impl AdamW {
             };
             self.step += 1;
             let t = self.step as f64;
-            let (b1, b2) = (cfg.beta1, cfg.beta2);
+            let (b1, b2, lr) = (cfg.beta1, cfg.beta2, cfg.learning_rate);
             let (c1, c2) = (1.0 - b1.powf(t), 1.0 - b2.powf(t));
             for (i, grad) in grads.iter().enumerate() {
                 if !grad.defined() {
                     continue;
                 }
-                let g = grad * scale;
-                let m = &self.m[i] * b1 + &g * (1.0 - b1);
-                let v = &self.v[i] * b2 + g.square() * (1.0 - b2);
-                self.m[i].copy_(&m);
-                self.v[i].copy_(&v);
-                let update = (&self.m[i] / c1) / ((&self.v[i] / c2).sqrt() + 1e-8);
+                let g = if scale == 1.0 {
+                    grad.shallow_clone()
+                } else {
+                    grad * scale
+                };
+                // m ← β₁m + (1 − β₁)g,  v ← β₂v + (1 − β₂)g²
+                let _ = self.m[i].lerp_(&g, 1.0 - b1);
+                let _ = self.v[i].lerp_(&g.square(), 1.0 - b2);
+                // p ← p − lr · (m / c₁) / (√(v / c₂) + ε)
+                let mut denominator = self.v[i].sqrt();
+                let _ = denominator.g_div_scalar_(c2.sqrt()).g_add_scalar_(1e-8);
                 let p = &mut self.params[i];
                 if self.decay[i] {
-                    let _ = p.g_mul_scalar_(1.0 - cfg.learning_rate * cfg.weight_decay);
+                    let _ = p.g_mul_scalar_(1.0 - lr * cfg.weight_decay);
                 }
-                let _ = p.g_sub_(&(update * cfg.learning_rate));
+                let _ = p.addcdiv_(&(&self.m[i] * (-lr / c1)), &denominator);
             }
             norm
         })
@@ -1325,4 +1340,71 @@ pub fn eval_prior(prior: &crate::prior::Prior, codes: &Tensor, states: &Tensor) 
         }
         total / n as f64
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two AdamW steps, the first clipped, against the formulas in f64 (decoupled decay on the
+    /// 2-D weight only).
+    #[test]
+    fn adamw_takes_the_clipped_decoupled_step_the_formulas_give() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let w0 = [0.5f64, -0.25, 1.0, 0.75, -1.5, 0.125];
+        let b0 = [0.2f64, -0.4];
+        let lin = vs.root() / "lin";
+        let w = lin.var_copy(
+            "weight",
+            &Tensor::from_slice(&w0.map(|x| x as f32)).view([2, 3]),
+        );
+        let b = lin.var_copy("bias", &Tensor::from_slice(&b0.map(|x| x as f32)));
+        let cfg = TrainConfig::default();
+        let mut opt = AdamW::new(&vs);
+        // Gradients of Σ w·gw + Σ b·gb are gw and gb; the first pair's norm exceeds the clip.
+        let steps: [([f64; 6], [f64; 2]); 2] = [
+            ([3.0, -1.0, 0.5, 2.0, 0.0, -4.0], [1.0, 2.0]),
+            ([0.1, 0.2, -0.3, 0.05, 0.0, 0.4], [-0.2, 0.1]),
+        ];
+        let mut params: Vec<f64> = w0.iter().chain(b0.iter()).copied().collect();
+        let (mut m, mut v) = (vec![0.0; 8], vec![0.0; 8]);
+        for (step, (gw, gb)) in steps.iter().enumerate() {
+            opt.zero_grad();
+            let loss = (&w * Tensor::from_slice(&gw.map(|x| x as f32)).view([2, 3]))
+                .sum(Kind::Float)
+                + (&b * Tensor::from_slice(&gb.map(|x| x as f32))).sum(Kind::Float);
+            loss.backward();
+            let norm = opt.clip_and_step(&cfg);
+
+            let g: Vec<f64> = gw.iter().chain(gb.iter()).copied().collect();
+            let want_norm = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+            assert!(
+                (norm - want_norm).abs() < 1e-5,
+                "norm {norm}, want {want_norm}"
+            );
+            let scale = if want_norm > cfg.grad_clip {
+                cfg.grad_clip / (want_norm + 1e-6)
+            } else {
+                1.0
+            };
+            let t = (step + 1) as f64;
+            let (c1, c2) = (1.0 - cfg.beta1.powf(t), 1.0 - cfg.beta2.powf(t));
+            for i in 0..8 {
+                let gi = g[i] * scale;
+                m[i] = cfg.beta1 * m[i] + (1.0 - cfg.beta1) * gi;
+                v[i] = cfg.beta2 * v[i] + (1.0 - cfg.beta2) * gi * gi;
+                if i < 6 {
+                    params[i] *= 1.0 - cfg.learning_rate * cfg.weight_decay;
+                }
+                params[i] -= cfg.learning_rate * (m[i] / c1) / ((v[i] / c2).sqrt() + 1e-8);
+            }
+        }
+        let got: Vec<f64> = [w.reshape([-1]), b.shallow_clone()]
+            .iter()
+            .flat_map(|t| Vec::<f64>::try_from(t.to_kind(Kind::Double)).unwrap())
+            .collect();
+        for (i, (g, want)) in got.iter().zip(params.iter()).enumerate() {
+            assert!((g - want).abs() < 1e-6, "parameter {i}: {g}, want {want}");
+        }
+    }
 }
