@@ -6,7 +6,9 @@
 #   setsid nohup bash scripts/row_queue.sh walker2d-high-medium 12000 8000 3000cpu >> runs/logs/row-B.log 2>&1 &
 # Arguments: DATASET (data/DATASET.hdf5), the lmap recipe's VQ-VAE and prior steps, and the baselines'
 # budget as baselines/run_queue.sh takes it (NNNcpu: the CPU seconds one lmap seed took, from its
-# manifest's cpu_seconds). Optional 5th argument: the seeds (default "0 1 2").
+# manifest's cpu_seconds), or `auto`: the CPU seconds the row's first seed took (VQ-VAE and prior),
+# to the nearest 10, read from its manifest once it is trained. Optional 5th argument: the seeds
+# (default "0 1 2").
 # Training and baselines run at the lowest priority: their budgets are steps and CPU seconds, which
 # other jobs do not change. An evaluation runs at normal priority: its 100 ms budget is wall-clock.
 # Results: runs/lmap/DATASET-sS (checkpoints), runs/eval/DATASET-sS (scripts/eval_lmap.py's rows),
@@ -44,6 +46,14 @@ for seed in $seeds; do
   exec 9>&-
 done
 
+if [ "$budget" = auto ]; then
+  first=${seeds%% *}
+  # The worker that trains the first seed holds its lock until it is trained and evaluated.
+  exec 9>"runs/lmap/$ds-s$first/.row.lock"; flock 9; exec 9>&-
+  budget=$(.venv/bin/python -c "import json, sys; m = json.load(open(sys.argv[1]))
+print(f\"{round((m['vqvae']['cpu_seconds'] + m['prior']['cpu_seconds']) / 10) * 10}cpu\")" "runs/lmap/$ds-s$first/manifest.json")
+  echo "$(date -u +%T) $ds baselines' budget: $budget (lmap seed $first's CPU seconds)"
+fi
 items=""
 for seed in $seeds; do
   for algo in bc iql cql; do items="$items $algo:$seed:$budget"; done
