@@ -361,6 +361,21 @@ impl PlannerConfig {
         Ok(())
     }
 
+    /// Sets the fields `compat = official` fixes (exploration, tree discount, value backup; see
+    /// [`Self::validate`]) to the official planner's values, except those `named` says a request
+    /// set itself: asking for the official planner must not inherit a model's lmap defaults.
+    pub fn take_official_fixed(&mut self, named: impl Fn(&str) -> bool) {
+        if !named("exploration") {
+            self.exploration = OFFICIAL_EXPLORATION;
+        }
+        if !named("tree_discount") {
+            self.tree_discount = OFFICIAL_TREE_DISCOUNT;
+        }
+        if !named("value_backup") {
+            self.value_backup = ValueBackup::LeafReturns;
+        }
+    }
+
     /// Levels pre-construction builds: `prebuild_depth`, or all D when it is 0 or larger, and
     /// always all D under `compat = official` (the official planner has no online expansion).
     pub fn prebuild_levels(&self) -> u32 {

@@ -195,11 +195,13 @@ pub fn apply_overrides(
         (setting.apply)(overrides, &mut c, &cfg.limits)
             .map_err(|why| ServeError::invalid(format!("overrides.{}", setting.wire), why))?;
     }
-    if c.compat == Compat::Official
-        && overrides.compat.is_some()
-        && overrides.value_backup.is_none()
-    {
-        c.value_backup = ValueBackup::LeafReturns;
+    if c.compat == Compat::Official && overrides.compat.is_some() {
+        c.take_official_fixed(|field| match field {
+            "exploration" => overrides.exploration.is_some(),
+            "tree_discount" => overrides.tree_discount.is_some(),
+            "value_backup" => overrides.value_backup.is_some(),
+            _ => false,
+        });
     }
     c.max_nodes = c.max_nodes.min(cfg.limits.max_tree_nodes);
     c.validate(spec)?;
@@ -298,10 +300,12 @@ mod tests {
     }
 
     #[test]
-    fn asking_for_the_official_planner_gets_its_backup_unless_the_request_names_one() {
+    fn asking_for_the_official_planner_gets_what_it_fixes_unless_the_request_names_it() {
         let cfg = ServerConfig::default();
         let model_default = PlannerConfig {
             value_backup: ValueBackup::PathRewards,
+            exploration: 1.0,
+            tree_discount: 0.95,
             ..PlannerConfig::default()
         };
         let official = PlannerSettings {
@@ -310,15 +314,36 @@ mod tests {
         };
         let c = apply_overrides(&model_default, &official, &cfg, &spec()).unwrap();
         assert_eq!(
-            (c.compat, c.value_backup),
-            (Compat::Official, ValueBackup::LeafReturns)
+            (c.compat, c.value_backup, c.exploration, c.tree_discount),
+            (
+                Compat::Official,
+                ValueBackup::LeafReturns,
+                lmap_planner::OFFICIAL_EXPLORATION,
+                lmap_planner::OFFICIAL_TREE_DISCOUNT
+            )
         );
-        let contradictory = PlannerSettings {
-            value_backup: Some("path_rewards".into()),
-            ..official
-        };
-        let e = apply_overrides(&model_default, &contradictory, &cfg, &spec()).unwrap_err();
-        assert!(e.to_string().contains("value_backup"), "{e}");
+        let contradictions = [
+            PlannerSettings {
+                value_backup: Some("path_rewards".into()),
+                ..official.clone()
+            },
+            PlannerSettings {
+                exploration: Some(1.0),
+                ..official.clone()
+            },
+            PlannerSettings {
+                tree_discount: Some(0.95),
+                ..official.clone()
+            },
+        ];
+        for (request, field) in
+            contradictions
+                .iter()
+                .zip(["value_backup", "exploration", "tree_discount"])
+        {
+            let e = apply_overrides(&model_default, request, &cfg, &spec()).unwrap_err();
+            assert!(e.to_string().contains(field), "{field}: {e}");
+        }
     }
 
     #[test]
