@@ -5,12 +5,14 @@ Run with the separate baselines venv (d3rlpy 2.8.1 pins gymnasium==1.0.0; see ba
     OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 .venv-baselines/bin/python baselines/train_d3rlpy.py \
         --algo iql --data data/hopper-mod-medium.hdf5 --seed 0 --steps 50000 --out runs/baselines/medium/iql-s0
 
-Equal compute: ``--wall-seconds S`` instead of ``--steps`` trains for about S seconds (the wall-clock one lmap
-training seed took on the same data). A calibration run of one epoch on the same data and config measures the
-throughput, and the run's steps are that rate times S, rounded down to whole epochs (so IQL's cosine schedule
-still ends at the last step); train.json records the budget, the calibration and the steps this gave.
-``--cpu-seconds S`` does the same with the calibration timed in this process's CPU seconds: the budget then
-does not depend on what else the machine runs (compare lmap's ``cpu_seconds`` in its manifest).
+Equal compute: ``--cpu-seconds S`` instead of ``--steps`` trains for S seconds of this process's CPU time
+(the CPU seconds one lmap training seed took on the same data: its manifest's ``cpu_seconds``); ``--wall-seconds
+S`` the same in wall-clock seconds. The budget is spent, not predicted once: a calibration epoch (same data,
+config and seed) gives a first plan of whole epochs, and after every epoch the plan is made again from the
+throughput this run has measured so far, so the run ends at the whole epoch nearest its budget however fast the
+calibration happened to run (a 1,000-step calibration beside other jobs had left runs 25-45% short). IQL's cosine
+learning-rate schedule follows the plan (its T_max moves with it, continuously, and reaches zero at the last
+step). train.json records the budget, the calibration, the steps trained and the CPU and wall seconds spent.
 
 Resumable: every --save-interval epochs the run writes a resume point (``resume.json`` naming
 ``resume-<step>.d3``: parameters, optimizer and learning-rate schedule states, the steps, the calibration and
@@ -34,6 +36,7 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
@@ -103,8 +106,8 @@ def make_algo(name: str, steps: int, device: str):
 
 def steps_for_budget(args: argparse.Namespace, dataset: d3rlpy.dataset.MDPDataset, out: Path,
                      seconds: float, clock) -> tuple[int, dict]:
-    """Whole epochs that fit in ``seconds`` of ``clock`` (``time.time`` or ``time.process_time``) at the
-    throughput of one calibration epoch (same data, config and seed; its own log directory)."""
+    """The first plan: whole epochs that fit in ``seconds`` of ``clock`` (``time.time`` or ``time.process_time``)
+    at the throughput of one calibration epoch (same data, config and seed; its own log directory)."""
     d3rlpy.seed(args.seed)
     probe = make_algo(args.algo, args.steps_per_epoch, args.device)
     fitter = probe.fitter(dataset, n_steps=args.steps_per_epoch, n_steps_per_epoch=args.steps_per_epoch,
@@ -125,6 +128,23 @@ def steps_for_budget(args: argparse.Namespace, dataset: d3rlpy.dataset.MDPDatase
     epochs = max(1, int(seconds * rate // args.steps_per_epoch))
     return epochs * args.steps_per_epoch, {"steps": args.steps_per_epoch, "steps_per_s": round(rate, 2),
                                            "clock": clock.__name__, "cpu_share": round(cpu_share, 3)}
+
+
+def replanned_steps(done: int, spent: float, budget_s: float, rate: float, steps_per_epoch: int) -> int:
+    """The run's last step: ``done`` plus the whole epochs that the budget not yet ``spent`` buys at ``rate``
+    steps per second, to the nearest epoch (so a run ends within half an epoch of its budget)."""
+    return done + round(max(budget_s - spent, 0.0) * rate / steps_per_epoch) * steps_per_epoch
+
+
+def cosine_schedules(algo) -> list:
+    """The cosine learning-rate schedules of ``algo``'s optimizers (IQL's actor): each must end at the last step.
+    torch's CosineAnnealingLR steps by the ratio of consecutive cosine values, so a new T_max bends the rest of
+    the schedule toward zero at the new end without a jump."""
+    from torch.optim.lr_scheduler import CosineAnnealingLR
+
+    modules = algo.impl.modules
+    found = [getattr(getattr(modules, f.name), "_lr_scheduler", None) for f in dataclasses.fields(modules)]
+    return [s for s in found if isinstance(s, CosineAnnealingLR)]
 
 
 RESUME = "resume.json"
@@ -200,18 +220,19 @@ def main() -> int:
     dataset, obs = load_dataset(args.data)
     settings = run_settings(args)
     state = load_resume(settings, out)
+    budget_s, clock = ((args.wall_seconds, time.time) if args.wall_seconds is not None
+                       else (args.cpu_seconds, time.process_time))
     if state is not None:
         args.steps, calibration, start = state["steps"], state["calibration"], state["step"]
         print(f"[{args.algo} s{args.seed}] resuming at step {start}/{args.steps} ({out / state['model']})",
               flush=True)
     else:
         calibration, start = None, 0
-        budget_s, clock = ((args.wall_seconds, time.time) if args.wall_seconds is not None
-                           else (args.cpu_seconds, time.process_time))
         if budget_s is not None:
             args.steps, calibration = steps_for_budget(args, dataset, out, budget_s, clock)
+            calibration["first_plan_steps"] = args.steps
             print(f"[{args.algo} s{args.seed}] {budget_s:.0f} s ({clock.__name__}) at "
-                  f"{calibration['steps_per_s']:.1f} steps/s: {args.steps} steps", flush=True)
+                  f"{calibration['steps_per_s']:.1f} steps/s: {args.steps} steps planned", flush=True)
     d3rlpy.seed(args.seed)
     algo = make_algo(args.algo, args.steps, args.device)
     history = []
@@ -225,9 +246,12 @@ def main() -> int:
         d3rlpy.seed(args.seed + start)  # a fresh sampler for the steps still to come
 
     t_fit, cpu_fit = time.time(), time.process_time()
+    clock_fit, earlier_spent = (clock(), earlier_cpu if clock is time.process_time else earlier_wall)
+    plan = args.steps
     fitter = algo.fitter(
         dataset,
-        n_steps=args.steps - start,
+        # A budget's plan moves with the measured throughput: room for ten times the first one.
+        n_steps=(plan - start) if budget_s is None else 10 * plan,
         n_steps_per_epoch=args.steps_per_epoch,
         experiment_name="logs",
         with_timestamp=False,
@@ -235,20 +259,30 @@ def main() -> int:
         show_progress=False,
         save_interval=10**9,  # the resume points below are the checkpoints
     )
+    done = start
     for epoch, metrics in fitter:
         done = start + epoch * args.steps_per_epoch
+        if budget_s is not None:
+            used = clock() - clock_fit
+            plan = replanned_steps(done, earlier_spent + used, budget_s, (done - start) / max(used, 1e-9),
+                                   args.steps_per_epoch)
+            for schedule in cosine_schedules(algo):
+                schedule.T_max = plan
         el = earlier_wall + time.time() - t_fit
         history.append({"epoch": done // args.steps_per_epoch, "step": done, "elapsed_s": round(el, 1),
                         **{k: float(v) for k, v in metrics.items()}})
         losses = {k: round(float(v), 4) for k, v in metrics.items() if k.endswith("loss") or k in ("temp", "alpha")}
-        print(f"[{args.algo} s{args.seed}] step {done}/{args.steps} {(done - start) / (time.time() - t_fit):.1f} "
+        print(f"[{args.algo} s{args.seed}] step {done}/{plan} {(done - start) / (time.time() - t_fit):.1f} "
               f"steps/s {losses}", flush=True)
         (out / "progress.json").write_text(json.dumps(history[-1]))
-        if epoch % args.save_interval == 0 and done < args.steps:
+        if done >= plan:
+            break
+        if epoch % args.save_interval == 0:
             save_resume(algo, out, {
-                **settings, "steps": args.steps, "calibration": calibration, "step": done, "history": history,
+                **settings, "steps": plan, "calibration": calibration, "step": done, "history": history,
                 "train_wall_s": el, "train_cpu_s": earlier_cpu + time.process_time() - cpu_fit,
             })
+    args.steps = done
     train_wall = earlier_wall + time.time() - t_fit
     train_cpu = earlier_cpu + time.process_time() - cpu_fit
 

@@ -1,0 +1,80 @@
+"""baselines/summarize.py files a row's evaluations beside the committed artifacts and prints the row from the
+committed copies alone: per run, then per method pooled over every seed's episodes, the pooled mean ± s.e.
+being exactly what all the episodes together give."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from lmap_client.scores import cvar, mean_stderr
+
+ROOT = Path(__file__).resolve().parents[1]
+DS = "toy-medium"
+
+
+def evaluation(where: Path, returns: list[float]) -> None:
+    """An evaluation directory as lmap_client.evaluate writes it (the fields summarize reads)."""
+    where.mkdir(parents=True)
+    scores = [r / 10 for r in returns]
+    stat = lambda v: dict(zip(("mean", "stderr"), mean_stderr(v), strict=True))  # noqa: E731
+    summary = {"episodes": len(returns), "failed": 0, "return": stat(returns), "normalized_score": stat(scores),
+               "length": stat([100.0] * len(returns)), "latency_ms": {"p50": 1.0, "p99": 2.0},
+               "iterations_per_decision": {"mean": 50.0}}
+    (where / "results.json").write_text(json.dumps({"summary": summary}))
+    with open(where / "episodes.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["episode", "return", "normalized_score", "length", "error"])
+        w.writerows([i, r, r / 10, 100, ""] for i, r in enumerate(returns))
+
+
+def summarize(root: Path) -> str:
+    done = subprocess.run([sys.executable, str(ROOT / "baselines/summarize.py"), DS, "--root", str(root)],
+                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "client-py")})
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def row(text: str, method: str) -> list[str]:
+    lines = [ln for ln in text.splitlines() if ln.startswith(f"| {method} |") and " x " in ln]
+    assert len(lines) == 1, text
+    return [c.strip() for c in lines[0].strip("|").split("|")]
+
+
+def test_a_rows_evaluations_are_filed_and_pooled_over_all_episodes(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    lmap = {seed: list(rng.normal(1000 + 300 * seed, 200, size=20)) for seed in range(3)}
+    iql = {seed: list(rng.normal(900, 150, size=20)) for seed in range(2)}
+    for seed, returns in lmap.items():
+        for which in ("defaults", "official", "nosearch"):
+            evaluation(tmp_path / f"runs/eval/{DS}-s{seed}/{which}", returns)
+    policies = tmp_path / "baselines/policies" / DS
+    policies.mkdir(parents=True)
+    for seed, returns in iql.items():
+        evaluation(tmp_path / f"runs/baselines/eval/{DS}/iql-s{seed}-500cpu", returns)
+        (policies / f"iql-s{seed}-500cpu.train.json").write_text(json.dumps({"steps": 7000 + seed * 1000,
+                                                                             "train_cpu_s": 498.5}))
+    first = summarize(tmp_path)
+
+    assert (tmp_path / f"models/evaluations/{DS}/lmap-s2-nosearch.episodes.csv").is_file()
+    assert (policies / "iql-s1-500cpu.eval.json").is_file()
+    everything = [r for returns in lmap.values() for r in returns]
+    cells = row(first, "lmap, server defaults")
+    assert cells[1] == "3 x 20 = 60"
+    assert cells[3] == "{:.1f} ± {:.1f}".format(*mean_stderr(everything))
+    assert cells[2] == "{:.2f} ± {:.2f}".format(*mean_stderr([r / 10 for r in everything]))
+    assert cells[4] == f"{cvar(everything):.1f}"
+    cells = row(first, "IQL (500 CPU s)")
+    assert cells[1] == "2 x 20 = 40" and cells[6] == "7000,8000"
+    assert cells[3] == "{:.1f} ± {:.1f}".format(*mean_stderr([r for v in iql.values() for r in v]))
+
+    # A fresh clone has the committed copies only: the same tables.
+    shutil.rmtree(tmp_path / "runs")
+    assert summarize(tmp_path) == first
