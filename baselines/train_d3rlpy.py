@@ -10,7 +10,7 @@ Equal compute: ``--cpu-seconds S`` instead of ``--steps`` trains for S seconds o
 S`` the same in wall-clock seconds. The budget is spent, not predicted once: a calibration epoch (same data,
 config and seed) gives a first plan of whole epochs, and after every epoch the plan is made again from the
 throughput this run has measured so far, so the run ends at the whole epoch nearest its budget however fast the
-calibration happened to run (a 1,000-step calibration beside other jobs had left runs 25-45% short). IQL's cosine
+calibration happened to run (a 1,000-step calibration beside other jobs had left runs up to 45% short). IQL's cosine
 learning-rate schedule follows the plan (its T_max moves with it, continuously, and reaches zero at the last
 step). train.json records the budget, the calibration, the steps trained and the CPU and wall seconds spent.
 
