@@ -164,8 +164,8 @@ def load_resume(settings: dict, out: Path) -> dict | None:
 
 
 def run_settings(args: argparse.Namespace) -> dict:
-    """What a resumed run must share with the run it continues; the budget as asked (a budget in seconds
-    is turned into steps once, at the start)."""
+    """What a resumed run must share with the run it continues; the budget as asked (its steps are a plan,
+    made again after every epoch, so the plan is not part of it)."""
     if args.wall_seconds is not None:
         budget = {"wall_seconds": args.wall_seconds}
     elif args.cpu_seconds is not None:
