@@ -36,7 +36,8 @@ ORDER = {"defaults": 0, "official": 1, "nosearch": 2, "bc": 3, "iql": 4, "cql": 
 # A baseline run: <algo>-s<seed>, with -<budget> for an equal-compute one (run_queue.sh: NNNs wall-clock
 # seconds, NNNcpu CPU seconds); runs of different budgets are different methods and never pooled.
 BASELINE_RUN = re.compile(r"^(?P<algo>[a-z]+)-s(?P<seed>\d+)(?:-(?P<budget>\d+(?:s|cpu)))?$")
-LMAP_RUN = re.compile(r"^lmap-s(?P<seed>\d+)-(?P<row>defaults|official|nosearch)$")
+# lmap's rows are scripts/eval_lmap.py's ROWS.
+LMAP_RUN = re.compile(rf"^lmap-s(?P<seed>\d+)-(?P<row>{'|'.join(LMAP_ROWS)})$")
 
 
 def method(name: str) -> tuple[int, str, str]:
