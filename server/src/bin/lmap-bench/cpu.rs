@@ -60,7 +60,7 @@ pub(crate) struct OfficialReference {
     pub(crate) latency: &'static [((usize, u32), f64)],
 }
 
-pub(crate) const OFFICIAL_REFERENCES: [OfficialReference; 2] = [
+pub(crate) const OFFICIAL_REFERENCES: [OfficialReference; 3] = [
     OfficialReference {
         cpu: "Intel Xeon with AVX-512 and AMX",
         matches: |c| c.bf16.amx_bf16,
@@ -81,6 +81,17 @@ pub(crate) const OFFICIAL_REFERENCES: [OfficialReference; 2] = [
             ((128, 3), 0.870),
             ((128, 4), 6.64),
             ((512, 3), 5.28),
+        ],
+    },
+    OfficialReference {
+        cpu: "AMD EPYC (family 25), AVX2, no AVX-512",
+        matches: |c| c.model == "AMD EPYC" && !c.avx512f,
+        latency: &[
+            ((128, 2), 0.120),
+            ((128, 3), 0.698),
+            ((128, 4), 5.71),
+            ((512, 2), 0.596),
+            ((512, 3), 4.86),
         ],
     },
 ];
