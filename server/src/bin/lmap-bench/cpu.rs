@@ -113,3 +113,41 @@ pub(crate) fn official_latency(
         .find(|(k, _)| *k == (width, depth))
         .map(|(_, s)| *s)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cpu(model: &str, amx_bf16: bool, avx512f: bool) -> CpuId {
+        CpuId {
+            model: model.into(),
+            bf16: CpuBf16 {
+                amx_bf16,
+                avx512_bf16: amx_bf16,
+            },
+            avx512f,
+        }
+    }
+
+    #[test]
+    fn each_cpu_finds_the_reference_measured_on_it_and_no_other() {
+        let found = |c: &CpuId| official_reference(c).map(|r| r.cpu);
+        let amx = cpu("Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz", true, true);
+        assert_eq!(found(&amx), Some(OFFICIAL_REFERENCES[0].cpu));
+        let avx512 = cpu("Intel(R) Xeon(R) Processor @ 2.00GHz", false, true);
+        assert_eq!(found(&avx512), Some(OFFICIAL_REFERENCES[1].cpu));
+        let epyc = cpu("AMD EPYC", false, false);
+        assert_eq!(found(&epyc), Some(OFFICIAL_REFERENCES[2].cpu));
+        assert_eq!(
+            official_latency(official_reference(&epyc), 128, 3),
+            Some(0.698)
+        );
+        assert_eq!(official_latency(official_reference(&epyc), 512, 4), None);
+        // Another CPU, or the same name with other instructions, has no reference.
+        assert_eq!(
+            found(&cpu("AMD EPYC 9654 96-Core Processor", false, true)),
+            None
+        );
+        assert_eq!(found(&cpu("AMD EPYC", false, true)), None);
+    }
+}
