@@ -123,6 +123,9 @@ pub(crate) fn server_default(depth: u32, lean: Lean, precision: Precision) -> St
     }
 }
 
+/// Untimed decisions of each configuration before the timed ones (fewer when they take long).
+const WARM_UPS: u32 = 3;
+
 /// Step number of [`server_default`] (after the [`steps`]), for `--only`.
 const SERVER_DEFAULT: usize = 7;
 
@@ -214,7 +217,11 @@ pub(crate) fn speedup_bench(
                 let mut model_s = Vec::new();
                 let started = Instant::now();
                 let mut rep = 0u64;
-                let mut warmed = false;
+                // Untimed warm-up: a new model's first decisions grow its buffers and the heap (with
+                // one warm-up decision, the first of two identical configurations timed 24–31 %
+                // slower at width 128). Up to 3 decisions within half a second; none once a decision
+                // takes seconds.
+                let (mut warm_ups, mut warm_up_s) = (0, 0.0);
                 while times.len() < reps
                     && (times.len() < 2 || started.elapsed().as_secs_f64() < max_seconds)
                 {
@@ -225,12 +232,12 @@ pub(crate) fn speedup_bench(
                     let t = Instant::now();
                     let d = decide(&mut eval, &mut search, &obs, None, None, 1)?;
                     let secs = t.elapsed().as_secs_f64();
-                    // One untimed warm-up unless a decision takes seconds anyway.
-                    if !warmed && secs < 2.0 {
-                        warmed = true;
+                    if warm_ups < WARM_UPS && warm_up_s < 0.5 && secs < 2.0 {
+                        warm_ups += 1;
+                        warm_up_s += secs;
                         continue;
                     }
-                    warmed = true;
+                    warm_ups = WARM_UPS;
                     times.push(secs);
                     let c = &d.stats.model_calls;
                     work.push((
