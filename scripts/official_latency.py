@@ -4,9 +4,9 @@ Times the official `MCTS_P` (pre-construction, 100 iterations, final decode) on 
 models, one thread, a fresh random normalized state per decision, in this process only: run one
 configuration per process, one process at a time, in the same hour as `lmap-bench speedup`.
 
-    git clone https://github.com/BaitingLuo/L-MAP /tmp/lmap-official   # commit 1f4379fe
-    sed -i "s/.to('cuda')/.to('cpu')/" /tmp/lmap-official/latentplan/search/mcts_expand.py
-    .venv-baselines/bin/python scripts/official_latency.py --official /tmp/lmap-official --width 128 --depth 3
+    git clone https://github.com/BaitingLuo/L-MAP "$OFFICIAL"   # commit 1f4379fe, any folder outside the repo
+    sed -i "s/.to('cuda')/.to('cpu')/" "$OFFICIAL/latentplan/search/mcts_expand.py"
+    .venv-baselines/bin/python scripts/official_latency.py --official "$OFFICIAL" --width 128 --depth 3
 
 Needs torch and networkx (`.venv-baselines` has both). Prints one JSON line: the CPU, the
 configuration, every timed repetition and their median.
