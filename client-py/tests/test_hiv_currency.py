@@ -155,3 +155,17 @@ def test_hiv_excess_work_warning_is_suppressed_and_result_kept():
         warnings.simplefilter("error")
         ours = hiv.integrate(s, 0.0, 0.0)
     np.testing.assert_allclose(ours, raw, rtol=1e-6)
+
+
+def test_the_committed_hiv_dataset_is_the_one_its_row_names():
+    """The one committed dataset (its source buffer cannot be): valid, HIV's, and the content the
+    quality table's HIV row and client-py/policies/README.md name."""
+    from pathlib import Path
+
+    from lmap_client.datasets import check_file, content_digest
+
+    path = Path(__file__).resolve().parents[1] / "policies" / "sac-hiv-s0-rerun" / "hiv-medium-replay.hdf5"
+    ds = check_file(path)
+    assert ds.metadata["env_id"] == "lmap/HIVTreatment-v0"
+    assert len(ds) == 40_000 and len(ds.episodes()) == 800
+    assert content_digest(ds) == "sha256:adb57566ff8478bb9937d48828ac1fac3fa0efc7bb33f0d95950eb1068c9f3f2"
