@@ -23,8 +23,9 @@ from pathlib import Path
 from demo import ROOT, free_port, stop, wait_ready
 
 # The official planner's row sets back what a model's manifest may change: it multiplies its out-of-distribution
-# term by zero (no support penalty), backs up leaf returns only, and searches 3 macros deep.
-OFFICIAL = {"compat": "official", "support_penalty": 0.0, "value_backup": "leaf_returns", "depth": 3}
+# term by zero (no support penalty), backs up leaf returns only, and searches 3 macros deep with 100 iterations
+# (its `mcts_itr`).
+OFFICIAL = {"compat": "official", "support_penalty": 0.0, "value_backup": "leaf_returns", "depth": 3, "iterations": 100}
 ROWS = {"defaults": {}, "official": OFFICIAL, "nosearch": {"no_search": True}}
 SERVER_BIN = ROOT / "target/release/lmap-server"
 
