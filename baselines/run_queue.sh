@@ -6,7 +6,8 @@
 #   (--cpu-seconds: equal compute that does not depend on the other jobs; lmap's manifest records cpu_seconds)
 #   e.g. bash baselines/run_queue.sh hopper-mod-medium "bc:0:20000 iql:0:30000 cql:0:10000"
 #        bash baselines/run_queue.sh currency-random "iql:0:1350s cql:0:1350s"   (runs go to .../iql-s0-1350s)
-# Two queues may share items (one per core): a run another queue holds (flock on RUN/.lock) is skipped.
+# Two queues may share items (one per core): a run another queue holds (flock on RUN/.lock) is skipped, and so
+# is one the repository holds already (baselines/committed.py: for NNNcpu, having spent >= 90 % of it).
 set -euo pipefail
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 ds=$1; shift
@@ -29,6 +30,12 @@ for item in $1; do
   exec 9>"$run/.lock"
   if ! flock -n 9; then
     echo "$(date -u +%T) skip $ds $name: another queue holds it"
+    exec 9>&-
+    continue
+  fi
+  # A fresh machine has no runs/: what the repository holds at this budget is not trained again.
+  if [ ! -f "$run/train.json" ] && why=$(.venv/bin/python baselines/committed.py "$pol" "$name" "$steps"); then
+    echo "$(date -u +%T) $ds $name: $why"
     exec 9>&-
     continue
   fi

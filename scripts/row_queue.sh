@@ -23,10 +23,18 @@ renice -n 19 $$ > /dev/null
 done_eval() { # all three rows of scripts/eval_lmap.py are written
   for row in defaults official nosearch; do [ -f "$1/$row/results.json" ] || return 1; done
 }
+committed_eval() { # the repository holds seed $1's three rows (baselines/summarize.py copies them there)
+  for row in defaults official nosearch; do [ -f "models/evaluations/$ds/lmap-s$1-$row.eval.json" ] || return 1; done
+}
 
 for seed in $seeds; do
   ckpt=runs/lmap/$ds-s$seed
   out=runs/eval/$ds-s$seed
+  # A fresh machine has no runs/: a seed whose rows the repository holds is not trained again.
+  if [ ! -f "$ckpt/manifest.json" ] && committed_eval "$seed"; then
+    echo "$(date -u +%T) lmap $ds seed $seed: committed already (models/evaluations/$ds)"
+    continue
+  fi
   mkdir -p "$ckpt"
   exec 9>"$ckpt/.row.lock"
   if ! flock -n 9; then
@@ -48,11 +56,18 @@ done
 
 if [ "$budget" = auto ]; then
   first=${seeds%% *}
-  # The worker that trains the first seed holds its lock until it is trained and evaluated.
-  exec 9>"runs/lmap/$ds-s$first/.row.lock"; flock 9; exec 9>&-
-  budget=$(.venv/bin/python -c "import json, sys; m = json.load(open(sys.argv[1]))
+  if [ -d "runs/lmap/$ds-s$first" ]; then
+    # The worker that trains the first seed holds its lock until it is trained and evaluated.
+    exec 9>"runs/lmap/$ds-s$first/.row.lock"; flock 9; exec 9>&-
+    budget=$(.venv/bin/python -c "import json, sys; m = json.load(open(sys.argv[1]))
 print(f\"{round((m['vqvae']['cpu_seconds'] + m['prior']['cpu_seconds']) / 10) * 10}cpu\")" "runs/lmap/$ds-s$first/manifest.json")
-  echo "$(date -u +%T) $ds baselines' budget: $budget (lmap seed $first's CPU seconds)"
+    echo "$(date -u +%T) $ds baselines' budget: $budget (lmap seed $first's CPU seconds)"
+  else
+    # Seed $first is committed, not here: the budget its baselines were given is in their file names.
+    budget=$(ls baselines/policies/"$ds"/ 2>/dev/null | sed -n 's/^[a-z]*-s[0-9]*-\([0-9]*cpu\)\.train\.json$/\1/p' | sort -u)
+    [ "$(echo "$budget" | wc -w)" = 1 ] || { echo "$ds: seed $first is not in runs/lmap and baselines/policies/$ds names no single NNNcpu budget ($budget): pass the budget" >&2; exit 2; }
+    echo "$(date -u +%T) $ds baselines' budget: $budget (the committed baselines')"
+  fi
 fi
 items=""
 for seed in $seeds; do

@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# What is left of the quality table (issue #19), in the order it runs: start it once per core, e.g.
+#   setsid nohup bash scripts/table_queue.sh >> runs/logs/table-A.log 2>&1 < /dev/null &
+#   sleep 30; setsid nohup bash scripts/table_queue.sh >> runs/logs/table-B.log 2>&1 < /dev/null &
+# The two workers share each row's items by their locks (scripts/row_queue.sh, baselines/run_queue.sh), and
+# every item resumes or is skipped when done, here or in the repository (a fresh machine trains nothing that is
+# committed: models/evaluations/DATASET for lmap's seeds, baselines/committed.py for the baselines). A dataset
+# missing from data/ is built first by its rebuild command (docs/results.md), by one worker while the other waits.
+# Rows this plan does not yet hold, because their data comes from the SAC reruns below once they finish:
+# the four medium-replay rows and the two medium-expert rows still waiting (see the status table).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+echo 19 > /proc/self/autogroup 2>/dev/null || true
+renice -n 19 $$ > /dev/null
+mkdir -p data runs/logs
+
+data() { # DATASET, then `python -m lmap_client.collect` arguments that build it
+  local ds=$1; shift
+  exec 8>"data/.$ds.lock"; flock 8
+  if [ ! -f "data/$ds.hdf5" ]; then
+    echo "$(date -u +%T) build data/$ds.hdf5: collect $*"
+    .venv/bin/python -m lmap_client.collect "$@" --out "data/$ds.hdf5"
+  fi
+  exec 8>&-
+}
+
+nine() { # the nine equal-compute baseline items of a row at BUDGET
+  local items="" seed algo
+  for seed in 0 1 2; do for algo in bc iql cql; do items="$items $algo:$seed:$1"; done; done
+  echo "$items"
+}
+
+# HIV (rebuilt data, committed beside its SAC run): 3 lmap seeds done, the baselines at seed 0's 1,290 CPU s.
+[ -f data/hiv-medium-replay.hdf5 ] || cp client-py/policies/sac-hiv-s0-rerun/hiv-medium-replay.hdf5 data/
+bash scripts/row_queue.sh hiv-medium-replay 6000 4000 1290cpu
+
+# Currency: every run is committed; the three that spent under 90 % of 1,350 CPU s are trained again.
+data currency-random random --env lmap/CurrencyExchange-v0 --steps 200000 --seed 0
+bash baselines/run_queue.sh currency-random "$(nine 1350cpu)"
+
+# One worker redoes the SAC runs whose replay buffers were lost, from step 0 on this machine (the medium-replay
+# rows need their buffers; hopper-mod's run also for medium-expert: the committed one has no resume point).
+flock -n runs/.sac-rerun.lock bash scripts/sac_queue.sh "lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0-rerun:250000 lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000 lmap/HopperHighNoise-v0:sac-hopper-high-s0-rerun:150000 lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0-rerun:500000" || true
+
+# hopper-mod-medium restarts on its pinned build (its three seeds are also issue #14's frontier).
+data hopper-mod-medium build --run-dir client-py/policies/sac-hopper-mod-s0 --kind medium --steps 300000 --seed 0
+bash scripts/row_queue.sh hopper-mod-medium 12000 8000 auto
+
+# walker2d-mod-medium: lmap's seeds are done; its two runs short of 3,000 CPU s are trained again.
+data walker2d-mod-medium build --run-dir client-py/policies/sac-walker2d-mod-s0 --kind medium --steps 300000 --seed 0
+bash baselines/run_queue.sh walker2d-mod-medium "$(nine 3000cpu)"
+
+data walker2d-mod-medium-expert build --run-dir client-py/policies/sac-walker2d-mod-s0 --kind medium-expert --steps 150000 --seed 0
+bash scripts/row_queue.sh walker2d-mod-medium-expert 12000 8000 auto
+
+# The high-noise Hopper rows restart on their pinned builds.
+data hopper-high-medium build --run-dir client-py/policies/sac-hopper-high-s0 --kind medium --steps 300000 --seed 0
+bash scripts/row_queue.sh hopper-high-medium 12000 8000 auto
+data hopper-high-medium-expert build --run-dir client-py/policies/sac-hopper-high-s0 --kind medium-expert --steps 150000 --seed 0
+bash scripts/row_queue.sh hopper-high-medium-expert 12000 8000 auto
+echo "$(date -u +%T) table queue done"
