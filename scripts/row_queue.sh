@@ -7,8 +7,8 @@
 # Arguments: DATASET (data/DATASET.hdf5), the lmap recipe's VQ-VAE and prior steps, and the baselines'
 # budget as baselines/run_queue.sh takes it (NNNcpu: the CPU seconds one lmap seed took, from its
 # manifest's cpu_seconds), or `auto`: the CPU seconds the row's first seed took (VQ-VAE and prior),
-# to the nearest 10, read from its manifest once it is trained. Optional 5th argument: the seeds
-# (default "0 1 2").
+# to the nearest 10, read from its manifest once it is trained, or `none`: the lmap seeds only (a
+# later call with a budget trains the baselines). Optional 5th argument: the seeds (default "0 1 2").
 # Training and baselines run at the lowest priority: their budgets are steps and CPU seconds, which
 # other jobs do not change. An evaluation runs at normal priority: its 100 ms budget is wall-clock.
 # Results: runs/lmap/DATASET-sS (checkpoints), runs/eval/DATASET-sS (scripts/eval_lmap.py's rows),
@@ -54,6 +54,10 @@ for seed in $seeds; do
   exec 9>&-
 done
 
+if [ "$budget" = none ]; then
+  echo "$(date -u +%T) lmap seeds of $ds done or held by another worker (baselines not asked for)"
+  exit 0
+fi
 if [ "$budget" = auto ]; then
   first=${seeds%% *}
   if [ -d "runs/lmap/$ds-s$first" ]; then

@@ -30,6 +30,31 @@ nine() { # the nine equal-compute baseline items of a row at BUDGET
   echo "$items"
 }
 
+frontier() { # DATASET: issue #14's quality-per-millisecond points of the row's three lmap seeds (runs/lmap/DATASET-sS),
+  # by one worker, each seed's as soon as its row_queue.sh lock is free; the baseline line is added when the docs
+  # take the table (scripts/frontier.py re-plots from the kept points).
+  local ds=$1 cks="" seed
+  local seeds_done
+  seeds_done=$(tail -n +2 "docs/frontier/$ds.csv" 2>/dev/null | cut -d, -f1 | sort -u | wc -l)
+  if [ "$seeds_done" -ge 3 ]; then echo "$(date -u +%T) frontier $ds: docs/frontier/$ds.csv has 3 seeds"; return 0; fi
+  exec 7>"runs/.frontier-$ds.lock"
+  if ! flock -n 7; then echo "$(date -u +%T) skip frontier $ds: another worker holds it"; exec 7>&-; return 0; fi
+  for seed in 0 1 2; do
+    mkdir -p "runs/lmap/$ds-s$seed"
+    exec 6>"runs/lmap/$ds-s$seed/.row.lock"; flock 6; exec 6>&-
+    if [ ! -f "runs/lmap/$ds-s$seed/manifest.json" ]; then
+      echo "$(date -u +%T) frontier $ds: seed $seed is not trained on this machine"; break
+    fi
+    cks="$cks --checkpoint runs/lmap/$ds-s$seed"
+    echo "$(date -u +%T) frontier $ds: seeds 0-$seed"
+    # Normal priority (the shell's own autogroup is at the lowest): the budgets are wall-clock.
+    # shellcheck disable=SC2086
+    setsid -w nice -n -19 .venv/bin/python scripts/frontier.py --name "$ds" $cks --budgets 100,20,5,10,50,200 \
+      --out "runs/frontier/$ds" >> "runs/logs/frontier-$ds.log" 2>&1
+  done
+  exec 7>&-
+}
+
 # HIV (rebuilt data, committed beside its SAC run): 3 lmap seeds done, the baselines at seed 0's 1,290 CPU s.
 [ -f data/hiv-medium-replay.hdf5 ] || cp client-py/policies/sac-hiv-s0-rerun/hiv-medium-replay.hdf5 data/
 bash scripts/row_queue.sh hiv-medium-replay 6000 4000 1290cpu
@@ -38,12 +63,16 @@ bash scripts/row_queue.sh hiv-medium-replay 6000 4000 1290cpu
 data currency-random random --env lmap/CurrencyExchange-v0 --steps 200000 --seed 0
 bash baselines/run_queue.sh currency-random "$(nine 1350cpu)"
 
+# hopper-mod-medium restarts on its pinned build. Its three lmap seeds come first, on both workers: they are also
+# issue #14's frontier, which one worker then measures seed by seed as each seed is trained and evaluated.
+data hopper-mod-medium build --run-dir client-py/policies/sac-hopper-mod-s0 --kind medium --steps 300000 --seed 0
+bash scripts/row_queue.sh hopper-mod-medium 12000 8000 none
+frontier hopper-mod-medium
+
 # One worker redoes the SAC runs whose replay buffers were lost, from step 0 on this machine (the medium-replay
 # rows need their buffers; hopper-mod's run also for medium-expert: the committed one has no resume point).
 flock -n runs/.sac-rerun.lock bash scripts/sac_queue.sh "lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0-rerun:250000 lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000 lmap/HopperHighNoise-v0:sac-hopper-high-s0-rerun:150000 lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0-rerun:500000" || true
 
-# hopper-mod-medium restarts on its pinned build (its three seeds are also issue #14's frontier).
-data hopper-mod-medium build --run-dir client-py/policies/sac-hopper-mod-s0 --kind medium --steps 300000 --seed 0
 bash scripts/row_queue.sh hopper-mod-medium 12000 8000 auto
 
 # walker2d-mod-medium: lmap's seeds are done; its two runs short of 3,000 CPU s are trained again.
