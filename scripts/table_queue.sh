@@ -6,8 +6,8 @@
 # every item resumes or is skipped when done, here or in the repository (a fresh machine trains nothing that is
 # committed: models/evaluations/DATASET for lmap's seeds, baselines/committed.py for the baselines). A dataset
 # missing from data/ is built first by its rebuild command (docs/results.md), by one worker while the other waits.
-# Rows this plan does not yet hold, because their data comes from the SAC reruns below once they finish:
-# the four medium-replay rows and the two medium-expert rows still waiting (see the status table).
+# The row this plan does not yet hold: walker2d-high-medium-expert, whose SAC run has no checkpoint at 2x its
+# medium return yet (see the status table).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 echo 19 > /proc/self/autogroup 2>/dev/null || true
@@ -28,6 +28,20 @@ nine() { # the nine equal-compute baseline items of a row at BUDGET
   local items="" seed algo
   for seed in 0 1 2; do for algo in bc iql cql; do items="$items $algo:$seed:$1"; done; done
   echo "$items"
+}
+
+expert_at_twice_medium() { # DATASET: its expert checkpoint's return is >= 2x its medium one's (issue #19's rule)
+  .venv/bin/python - "data/$1.hdf5" <<'PY'
+import sys
+import h5py
+with h5py.File(sys.argv[1], "r") as f:
+    m = f["metadata"]
+    medium, expert = float(m["medium_checkpoint_return"][()]), float(m["expert_checkpoint_return"][()])
+ok = expert >= 2 * medium
+print(f"{sys.argv[1]}: expert checkpoint {expert:.1f}, medium {medium:.1f} ({expert / medium:.2f}x): "
+      + ("the row is trained" if ok else "under 2x, the row waits for a longer SAC run"))
+sys.exit(0 if ok else 1)
+PY
 }
 
 frontier() { # DATASET: issue #14's quality-per-millisecond points of the row's three lmap seeds (runs/lmap/DATASET-sS),
@@ -87,4 +101,18 @@ data hopper-high-medium build --run-dir client-py/policies/sac-hopper-high-s0 --
 bash scripts/row_queue.sh hopper-high-medium 12000 8000 auto
 data hopper-high-medium-expert build --run-dir client-py/policies/sac-hopper-high-s0 --kind medium-expert --steps 150000 --seed 0
 bash scripts/row_queue.sh hopper-high-medium-expert 12000 8000 auto
+
+# The rows the SAC reruns give, once all four have finished (a worker that did not run them waits on their lock).
+# A medium-replay row is its rerun's replay buffer up to the rerun's own medium checkpoint: the buffer lives in
+# runs/ only, so on a machine that lost it the build stops here with the missing file's name.
+exec 8>runs/.sac-rerun.lock; flock 8; exec 8>&-
+for run in walker2d-mod hopper-mod hopper-high walker2d-high; do
+  data "$run-medium-replay" build --run-dir "runs/sac-$run-s0-rerun" --kind medium-replay
+  bash scripts/row_queue.sh "$run-medium-replay" 12000 8000 auto
+done
+# hopper-mod-medium-expert: the rerun's medium and best checkpoints, the best at >= 2x the medium's return.
+data hopper-mod-medium-expert build --run-dir runs/sac-hopper-mod-s0-rerun --kind medium-expert --steps 150000 --seed 0
+if expert_at_twice_medium hopper-mod-medium-expert; then
+  bash scripts/row_queue.sh hopper-mod-medium-expert 12000 8000 auto
+fi
 echo "$(date -u +%T) table queue done"
