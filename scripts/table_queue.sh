@@ -73,9 +73,9 @@ frontier() { # DATASET: issue #14's quality-per-millisecond points of the row's 
 [ -f data/hiv-medium-replay.hdf5 ] || cp client-py/policies/sac-hiv-s0-rerun/hiv-medium-replay.hdf5 data/
 bash scripts/row_queue.sh hiv-medium-replay 6000 4000 1290cpu
 
-# Currency: every run is committed; the three that spent under 90 % of 1,350 CPU s are trained again.
+# Currency: every run is committed (lmap's three seeds, and the nine baselines at >= 90 % of 1,350 CPU s).
 data currency-random random --env lmap/CurrencyExchange-v0 --steps 200000 --seed 0
-bash baselines/run_queue.sh currency-random "$(nine 1350cpu)"
+bash scripts/row_queue.sh currency-random 6000 4000 1350cpu
 
 # hopper-mod-medium restarts on its pinned build. Its three lmap seeds come first, on both workers: they are also
 # issue #14's frontier, which one worker then measures seed by seed as each seed is trained and evaluated.
