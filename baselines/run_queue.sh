@@ -8,7 +8,9 @@
 #        bash baselines/run_queue.sh currency-random "iql:0:1350s cql:0:1350s"   (runs go to .../iql-s0-1350s)
 # Two queues may share items (one per core): a run another queue holds (flock on RUN/.lock) is skipped, and so
 # is one the repository holds already (baselines/committed.py: for NNNcpu, having spent >= 90 % of it).
+# Runs at the lowest priority (scripts/lowest_priority.sh): its budgets are steps and CPU seconds.
 set -euo pipefail
+. "$(dirname "$0")/../scripts/lowest_priority.sh"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 ds=$1; shift
 # Evaluate in the environment the dataset was collected in (its metadata/env_id).

@@ -14,11 +14,10 @@
 # Results: runs/lmap/DATASET-sS (checkpoints), runs/eval/DATASET-sS (scripts/eval_lmap.py's rows),
 # runs/baselines/DATASET and baselines/policies/DATASET (baselines/run_queue.sh).
 set -euo pipefail
+. "$(dirname "$0")/lowest_priority.sh"
 [ $# -ge 4 ] || { echo "usage: $0 DATASET VQVAE_STEPS PRIOR_STEPS BASELINE_BUDGET [\"SEEDS\"]" >&2; exit 2; }
 ds=$1 vq=$2 prior=$3 budget=$4 seeds=${5:-0 1 2}
 [ -f "data/$ds.hdf5" ] || { echo "data/$ds.hdf5 is missing (its rebuild command is in docs/results.md)" >&2; exit 2; }
-echo 19 > /proc/self/autogroup 2>/dev/null || true
-renice -n 19 $$ > /dev/null
 
 done_eval() { # all three rows of scripts/eval_lmap.py are written
   for row in defaults official nosearch; do [ -f "$1/$row/results.json" ] || return 1; done
@@ -46,7 +45,7 @@ for seed in $seeds; do
     echo "$(date -u +%T) lmap $ds seed $seed: evaluated already ($out)"
   else
     echo "$(date -u +%T) eval lmap $ds seed $seed -> $out"
-    # Back to normal priority (the shell's own autogroup is at the lowest).
+    # Back to normal priority, in a session of its own (this one's autogroup is at the lowest).
     setsid -w nice -n -19 .venv/bin/python scripts/eval_lmap.py --checkpoint "$ckpt" --workers 1 --out "$out" \
       > "$ckpt/eval.log" 2>&1
     cat "$out"/*.txt

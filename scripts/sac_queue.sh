@@ -10,10 +10,8 @@
 # client-py/policies/RUN_NAME/resume/ so that a new machine resumes the run (without the replay
 # buffer, which is too large to commit: sac.py refills it with the current policy).
 set -euo pipefail
+. "$(dirname "$0")/lowest_priority.sh"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
-# With the kernel's autogroups, nice acts only inside the process's session: started with
-# setsid, the queue would get a full share against the builds beside it. Lower its group too.
-echo 19 > /proc/self/autogroup 2>/dev/null || true
 [ $# -eq 1 ] || { echo "usage: $0 \"ENV_ID:RUN_NAME:STEPS ...\"" >&2; exit 2; }
 for item in $1; do
   IFS=: read -r env name steps <<<"$item"

@@ -9,9 +9,8 @@
 # The row this plan does not yet hold: walker2d-high-medium-expert, whose SAC run has no checkpoint at 2x its
 # medium return yet (see the status table).
 set -euo pipefail
+. "$(dirname "$0")/lowest_priority.sh"
 cd "$(dirname "$0")/.."
-echo 19 > /proc/self/autogroup 2>/dev/null || true
-renice -n 19 $$ > /dev/null
 mkdir -p data runs/logs
 
 data() { # DATASET, then `python -m lmap_client.collect` arguments that build it
@@ -61,7 +60,7 @@ frontier() { # DATASET: issue #14's quality-per-millisecond points of the row's 
     fi
     cks="$cks --checkpoint runs/lmap/$ds-s$seed"
     echo "$(date -u +%T) frontier $ds: seeds 0-$seed"
-    # Normal priority (the shell's own autogroup is at the lowest): the budgets are wall-clock.
+    # Normal priority (a session of its own: this one's autogroup is at the lowest): the budgets are wall-clock.
     # shellcheck disable=SC2086
     setsid -w nice -n -19 .venv/bin/python scripts/frontier.py --name "$ds" $cks --budgets 100,20,5,10,50,200 \
       --out "runs/frontier/$ds" >> "runs/logs/frontier-$ds.log" 2>&1

@@ -9,8 +9,8 @@
 # training logs beside it (vqvae.log, prior.log). The recipe is the shipped one: cpu preset,
 # batch 512, lr 3e-4, the default validation split and best-validation weights.
 set -euo pipefail
+. "$(dirname "$0")/lowest_priority.sh"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
-echo 19 > /proc/self/autogroup 2>/dev/null || true
 [ $# -eq 1 ] || { echo "usage: $0 \"DATASET:SEED:VQVAE_STEPS:PRIOR_STEPS ...\"" >&2; exit 2; }
 train=target/release/lmap-train
 [ -x "$train" ] || { echo "$train is missing: cargo build --release -p lmap-models --bin lmap-train" >&2; exit 2; }
