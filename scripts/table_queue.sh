@@ -23,12 +23,6 @@ data() { # DATASET, then `python -m lmap_client.collect` arguments that build it
   exec 8>&-
 }
 
-nine() { # the nine equal-compute baseline items of a row at BUDGET
-  local items="" seed algo
-  for seed in 0 1 2; do for algo in bc iql cql; do items="$items $algo:$seed:$1"; done; done
-  echo "$items"
-}
-
 expert_at_twice_medium() { # DATASET: its expert checkpoint's return is >= 2x its medium one's (issue #19's rule)
   .venv/bin/python - "data/$1.hdf5" <<'PY'
 import sys
@@ -88,9 +82,9 @@ flock -n runs/.sac-rerun.lock bash scripts/sac_queue.sh "lmap/Walker2dModNoise-v
 
 bash scripts/row_queue.sh hopper-mod-medium 12000 8000 auto
 
-# walker2d-mod-medium: lmap's seeds are done; its two runs short of 3,000 CPU s are trained again.
+# walker2d-mod-medium: lmap's seeds are committed; its two runs short of 3,000 CPU s are trained again.
 data walker2d-mod-medium build --run-dir client-py/policies/sac-walker2d-mod-s0 --kind medium --steps 300000 --seed 0
-bash baselines/run_queue.sh walker2d-mod-medium "$(nine 3000cpu)"
+bash scripts/row_queue.sh walker2d-mod-medium 12000 8000 3000cpu
 
 data walker2d-mod-medium-expert build --run-dir client-py/policies/sac-walker2d-mod-s0 --kind medium-expert --steps 150000 --seed 0
 bash scripts/row_queue.sh walker2d-mod-medium-expert 12000 8000 auto
