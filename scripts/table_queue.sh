@@ -37,10 +37,10 @@ sys.exit(0 if ok else 1)
 PY
 }
 
-frontier() { # DATASET: issue #14's quality-per-millisecond points of the row's three lmap seeds (runs/lmap/DATASET-sS),
+frontier() { # DATASET: issue #14's quality-per-millisecond points of the row's three lmap seeds,
   # by one worker, each seed's as soon as its row_queue.sh lock is free; the baseline line is added when the docs
   # take the table (scripts/frontier.py re-plots from the kept points).
-  local ds=$1 cks="" seed
+  local ds=$1 cks="" seed ck
   local seeds_done
   seeds_done=$(tail -n +2 "docs/frontier/$ds.csv" 2>/dev/null | cut -d, -f1 | sort -u | wc -l)
   if [ "$seeds_done" -ge 3 ]; then echo "$(date -u +%T) frontier $ds: docs/frontier/$ds.csv has 3 seeds"; return 0; fi
@@ -49,10 +49,13 @@ frontier() { # DATASET: issue #14's quality-per-millisecond points of the row's 
   for seed in 0 1 2; do
     mkdir -p "runs/lmap/$ds-s$seed"
     exec 6>"runs/lmap/$ds-s$seed/.row.lock"; flock 6; exec 6>&-
-    if [ ! -f "runs/lmap/$ds-s$seed/manifest.json" ]; then
-      echo "$(date -u +%T) frontier $ds: seed $seed is not trained on this machine"; break
+    # The checkpoint trained here, else the committed one (models/seeds/: a fresh machine does not retrain it).
+    ck=runs/lmap/$ds-s$seed
+    [ -f "$ck/manifest.json" ] || ck=models/seeds/$ds-s$seed
+    if [ ! -f "$ck/manifest.json" ]; then
+      echo "$(date -u +%T) frontier $ds: seed $seed is neither in runs/lmap nor in models/seeds"; break
     fi
-    cks="$cks --checkpoint runs/lmap/$ds-s$seed"
+    cks="$cks --checkpoint $ck"
     echo "$(date -u +%T) frontier $ds: seeds 0-$seed"
     # Normal priority (a session of its own: this one's autogroup is at the lowest): the budgets are wall-clock.
     # shellcheck disable=SC2086
