@@ -15,3 +15,8 @@ fi
 export LMAP_QUEUE_SESSION=1
 echo 19 > /proc/self/autogroup 2>/dev/null || true
 renice -n 19 $$ > /dev/null
+
+normal_priority() { # COMMAND...: back at normal priority, in a session (an autogroup) of its own; for work whose
+  # budget is wall-clock (evaluations, the frontier)
+  setsid -w nice -n -19 "$@"
+}

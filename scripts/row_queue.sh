@@ -45,8 +45,7 @@ for seed in $seeds; do
     echo "$(date -u +%T) lmap $ds seed $seed: evaluated already ($out)"
   else
     echo "$(date -u +%T) eval lmap $ds seed $seed -> $out"
-    # Back to normal priority, in a session of its own (this one's autogroup is at the lowest).
-    setsid -w nice -n -19 .venv/bin/python scripts/eval_lmap.py --checkpoint "$ckpt" --workers 1 --out "$out" \
+    normal_priority .venv/bin/python scripts/eval_lmap.py --checkpoint "$ckpt" --workers 1 --out "$out" \
       > "$ckpt/eval.log" 2>&1
     cat "$out"/*.txt
   fi

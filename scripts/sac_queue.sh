@@ -27,7 +27,7 @@ for item in $1; do
     [ -f "$committed/config.json" ] && cp "$committed/config.json" "runs/$name/"
     echo "$(date -u +%T) resuming $name from $committed/resume/model.zip"
   fi
-  nice -n 19 .venv/bin/python -m lmap_client.collect train-sac --env "$env" --run-dir "runs/$name" \
+  .venv/bin/python -m lmap_client.collect train-sac --env "$env" --run-dir "runs/$name" \
     --steps "$steps" --seed 0
 done
 echo "$(date -u +%T) queue done"

@@ -57,9 +57,8 @@ frontier() { # DATASET: issue #14's quality-per-millisecond points of the row's 
     fi
     cks="$cks --checkpoint $ck"
     echo "$(date -u +%T) frontier $ds: seeds 0-$seed"
-    # Normal priority (a session of its own: this one's autogroup is at the lowest): the budgets are wall-clock.
     # shellcheck disable=SC2086
-    setsid -w nice -n -19 .venv/bin/python scripts/frontier.py --name "$ds" $cks --budgets 100,20,5,10,50,200 \
+    normal_priority .venv/bin/python scripts/frontier.py --name "$ds" $cks --budgets 100,20,5,10,50,200 \
       --out "runs/frontier/$ds" >> "runs/logs/frontier-$ds.log" 2>&1 ||
       { echo "$(date -u +%T) frontier $ds failed: runs/logs/frontier-$ds.log (the rest of the queue goes on)"; break; }
   done

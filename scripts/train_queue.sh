@@ -23,10 +23,10 @@ for item in $1; do
   mkdir -p "$out"
   echo "$(date -u +%T) lmap $data seed $seed -> $out (VQ-VAE $vq steps, prior $prior)"
   start=$(date +%s)
-  nice -n 19 "$train" vqvae --data "$file" --preset cpu --steps "$vq" --batch-size 512 --lr 3e-4 \
+  "$train" vqvae --data "$file" --preset cpu --steps "$vq" --batch-size 512 --lr 3e-4 \
     --seed "$seed" --out "$out" --quiet >> "$out/vqvae.log" 2>&1
   mid=$(date +%s)
-  nice -n 19 "$train" prior --ckpt "$out" --data "$file" --steps "$prior" --batch-size 512 --lr 3e-4 \
+  "$train" prior --ckpt "$out" --data "$file" --steps "$prior" --batch-size 512 --lr 3e-4 \
     --seed "$seed" --quiet >> "$out/prior.log" 2>&1
   end=$(date +%s)
   echo "$(date -u +%T) done $out: VQ-VAE $((mid - start)) s, prior $((end - mid)) s (this invocation)"
