@@ -58,16 +58,21 @@ if [ "$budget" = none ]; then
 fi
 if [ "$budget" = auto ]; then
   first=${seeds%% *}
+  manifest=runs/lmap/$ds-s$first/manifest.json
   if [ -d "runs/lmap/$ds-s$first" ]; then
     # The worker that trains the first seed holds its lock until it is trained and evaluated.
     exec 9>"runs/lmap/$ds-s$first/.row.lock"; flock 9; exec 9>&-
+  fi
+  # A fresh machine has the committed checkpoint only (models/seeds/), its manifest with it.
+  [ -f "$manifest" ] || manifest=models/seeds/$ds-s$first/manifest.json
+  if [ -f "$manifest" ]; then
     budget=$(.venv/bin/python -c "import json, sys; m = json.load(open(sys.argv[1]))
-print(f\"{round((m['vqvae']['cpu_seconds'] + m['prior']['cpu_seconds']) / 10) * 10}cpu\")" "runs/lmap/$ds-s$first/manifest.json")
-    echo "$(date -u +%T) $ds baselines' budget: $budget (lmap seed $first's CPU seconds)"
+print(f\"{round((m['vqvae']['cpu_seconds'] + m['prior']['cpu_seconds']) / 10) * 10}cpu\")" "$manifest")
+    echo "$(date -u +%T) $ds baselines' budget: $budget (lmap seed $first's CPU seconds, $manifest)"
   else
-    # Seed $first is committed, not here: the budget its baselines were given is in their file names.
+    # Seed $first's checkpoint is not here: the budget its baselines were given is in their file names.
     budget=$(ls baselines/policies/"$ds"/ 2>/dev/null | sed -n 's/^[a-z]*-s[0-9]*-\([0-9]*cpu\)\.train\.json$/\1/p' | sort -u)
-    [ "$(echo "$budget" | wc -w)" = 1 ] || { echo "$ds: seed $first is not in runs/lmap and baselines/policies/$ds names no single NNNcpu budget ($budget): pass the budget" >&2; exit 2; }
+    [ "$(echo "$budget" | wc -w)" = 1 ] || { echo "$ds: seed $first's manifest is neither in runs/lmap nor in models/seeds and baselines/policies/$ds names no single NNNcpu budget ($budget): pass the budget" >&2; exit 2; }
     echo "$(date -u +%T) $ds baselines' budget: $budget (the committed baselines')"
   fi
 fi

@@ -79,11 +79,13 @@ data hopper-mod-medium build --run-dir client-py/policies/sac-hopper-mod-s0 --ki
 bash scripts/row_queue.sh hopper-mod-medium 12000 8000 none
 frontier hopper-mod-medium
 
+# Its equal-compute baselines next: they are the frontier's baseline line, and each run is committed when it ends,
+# while a SAC rerun lives in runs/ only (about 8 core-hours in all) and is lost with the machine.
+bash scripts/row_queue.sh hopper-mod-medium 12000 8000 auto
+
 # One worker redoes the SAC runs whose replay buffers were lost, from step 0 on this machine (the medium-replay
 # rows need their buffers; hopper-mod's run also for medium-expert: the committed one has no resume point).
 flock -n runs/.sac-rerun.lock bash scripts/sac_queue.sh "lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0-rerun:250000 lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000 lmap/HopperHighNoise-v0:sac-hopper-high-s0-rerun:150000 lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0-rerun:500000" || true
-
-bash scripts/row_queue.sh hopper-mod-medium 12000 8000 auto
 
 # walker2d-mod-medium: lmap's seeds are committed; its two runs short of 3,000 CPU s are trained again.
 data walker2d-mod-medium build --run-dir client-py/policies/sac-walker2d-mod-s0 --kind medium --steps 300000 --seed 0
