@@ -21,7 +21,6 @@ import argparse
 import csv
 import json
 import platform
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -32,13 +31,20 @@ BUDGETS = (5, 10, 20, 50, 100, 200)
 
 
 def cpu_model() -> str:
+    """The model name with what tells same-named CPUs apart: "AMD EPYC" is an AVX2 part (family 25) on some
+    machines and an AVX-512 one (family 26) on others, and their f32 kernels round differently."""
+    fields: dict[str, str] = {}
     try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return platform.processor() or "unknown CPU"
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
+    except OSError:
+        return platform.processor() or "unknown CPU"
+    flags = set(fields.get("flags", "").split())
+    simd = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+    extra = [name for flag, name in (("avx512_bf16", "AVX512-BF16"), ("amx_bf16", "AMX")) if flag in flags]
+    return (f"{fields.get('model name', 'unknown CPU')} (family {fields.get('cpu family', '?')}, "
+            + ", ".join([simd, *extra]) + ")")
 
 
 def score_of(row: dict) -> float:
