@@ -11,8 +11,9 @@ defaults included) at that budget, one env worker. Writes OUT/frontier.csv (one 
 OUT/frontier.md (the pooled table) and OUT/frontier.png. Scores are D4RL normalized where the environment has a
 reference, else raw returns. Budget-limited results depend on the CPU: the table names it.
 
-Resumable: each finished point is kept in OUT/points/ (its episodes' scores and its decisions' iterations), and
-a rerun with the same arguments measures only the points not there yet. Points run in the order given.
+Resumable: each finished point is kept in OUT/points/ (its episodes' scores and how many decisions ran each number
+of iterations: a few kB, small enough to commit beside the table), and a rerun with the same arguments measures only
+the points not there yet, so a new --baseline only redraws. Points run in the order given.
 """
 
 from __future__ import annotations
@@ -50,6 +51,21 @@ def cpu_model() -> str:
 def score_of(row: dict) -> float:
     n = row.get("normalized_score")
     return float(n) if isinstance(n, float) and not np.isnan(n) else float(row["return"])
+
+
+def iteration_counts(iterations: list) -> dict[str, int]:
+    """How many decisions ran each number of iterations (a point's file keeps this, not every decision's)."""
+    counts: dict[str, int] = {}
+    for i in iterations:
+        counts[str(int(i))] = counts.get(str(int(i)), 0) + 1
+    return counts
+
+
+def iterations_of(measured: dict) -> list[float]:
+    """Every decision's iterations of a kept point (files from before 2026-12-24 list them one by one)."""
+    if "iteration_counts" in measured:
+        return [float(i) for i, n in measured["iteration_counts"].items() for _ in range(n)]
+    return [float(i) for i in measured["iterations"]]
 
 
 def parse_baseline(text: str) -> tuple[str, float, float]:
@@ -98,19 +114,20 @@ def main() -> None:
                     lat = result.summary.get("latency_ms") or {}
                     measured = {"checkpoint": str(ck), "episodes": args.episodes, "seed": args.seed,
                                 "failed": len(result.rows) - len(ok), "scores": [score_of(r) for r in ok],
-                                "iterations": [float(i) for r in ok for i in r.get("_iterations", [])],
+                                "iteration_counts": iteration_counts([i for r in ok for i in r.get("_iterations", [])]),
                                 "latency_p50_ms": lat.get("p50", ""), "latency_p99_ms": lat.get("p99", "")}
                     tmp = done[point].with_suffix(".tmp")
                     tmp.write_text(json.dumps(measured))
                     tmp.replace(done[point])
+                    its = iterations_of(measured)
                     print(f"{ck} {point:>8}: score {np.mean(measured['scores']):8.2f}  iterations "
-                          f"{np.mean(measured['iterations']) if measured['iterations'] else 0.0:6.1f}"
+                          f"{np.mean(its) if its else 0.0:6.1f}"
                           f"  failed {measured['failed']}", flush=True)
         for point, budget, _ in points:
             measured = json.loads(done[point].read_text())
             if (measured["checkpoint"], measured["episodes"], measured["seed"]) != (str(ck), args.episodes, args.seed):
                 raise SystemExit(f"{done[point]} was measured with other arguments: remove it or choose another --out")
-            ep_scores, its = measured["scores"], measured["iterations"]
+            ep_scores, its = measured["scores"], iterations_of(measured)
             scores.setdefault(point, []).extend(ep_scores)
             iterations.setdefault(point, []).extend(its)
             rows.append({"checkpoint": str(ck), "point": point, "budget_ms": budget, "episodes": len(ep_scores),
