@@ -33,7 +33,7 @@ BUDGETS = (5, 10, 20, 50, 100, 200)
 
 def cpu_model() -> str:
     """The model name with what tells same-named CPUs apart: "AMD EPYC" is an AVX2 part (family 25) on some
-    machines and an AVX-512 one (family 26) on others, and their f32 kernels round differently."""
+    machines and a faster AVX-512 one (family 26) on others, and a budget buys more iterations on the second."""
     fields: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
