@@ -22,6 +22,7 @@ import argparse
 import csv
 import json
 import platform
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -55,10 +56,7 @@ def score_of(row: dict) -> float:
 
 def iteration_counts(iterations: list) -> dict[str, int]:
     """How many decisions ran each number of iterations (a point's file keeps this, not every decision's)."""
-    counts: dict[str, int] = {}
-    for i in iterations:
-        counts[str(int(i))] = counts.get(str(int(i)), 0) + 1
-    return counts
+    return dict(Counter(str(int(i)) for i in iterations))
 
 
 def iterations_of(measured: dict) -> list[float]:
