@@ -83,9 +83,23 @@ frontier hopper-mod-medium
 # while a SAC rerun lives in runs/ only (about 8 core-hours in all) and is lost with the machine.
 bash scripts/row_queue.sh hopper-mod-medium 12000 8000 auto
 
-# One worker redoes the SAC runs whose replay buffers were lost, from step 0 on this machine (the medium-replay
-# rows need their buffers; hopper-mod's run also for medium-expert: the committed one has no resume point).
-flock -n runs/.sac-rerun.lock bash scripts/sac_queue.sh "lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0-rerun:250000 lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000 lmap/HopperHighNoise-v0:sac-hopper-high-s0-rerun:150000 lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0-rerun:500000" || true
+# One worker redoes the SAC runs whose replay buffers were lost, from step 0 on this machine, each only until its
+# saved buffer holds its own medium checkpoint (":medium": all a medium-replay row needs; about 5.6 core-hours
+# for the four instead of 9 to their full lengths), and builds each one's medium-replay dataset at once, since the
+# buffer lives in runs/ only. The rows follow at the end of the plan.
+reruns="lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000:medium lmap/HopperHighNoise-v0:sac-hopper-high-s0-rerun:150000:medium"
+reruns="$reruns lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0-rerun:250000:medium lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0-rerun:500000:medium"
+exec 5>runs/.sac-rerun.lock
+if flock -n 5; then
+  if bash scripts/sac_queue.sh "$reruns"; then
+    for run in hopper-mod hopper-high walker2d-mod walker2d-high; do
+      data "$run-medium-replay" build --run-dir "runs/sac-$run-s0-rerun" --kind medium-replay
+    done
+  else
+    echo "$(date -u +%T) SAC reruns failed (the rest of the queue goes on)"
+  fi
+fi
+exec 5>&-
 
 # walker2d-mod-medium: lmap's seeds are committed; its two runs short of 3,000 CPU s are trained again.
 data walker2d-mod-medium build --run-dir client-py/policies/sac-walker2d-mod-s0 --kind medium --steps 300000 --seed 0
@@ -100,14 +114,17 @@ bash scripts/row_queue.sh hopper-high-medium 12000 8000 auto
 data hopper-high-medium-expert build --run-dir client-py/policies/sac-hopper-high-s0 --kind medium-expert --steps 150000 --seed 0
 bash scripts/row_queue.sh hopper-high-medium-expert 12000 8000 auto
 
-# The rows the SAC reruns give, once all four have finished (a worker that did not run them waits on their lock).
+# The rows the SAC reruns give, once all four have stopped (a worker that did not run them waits on their lock).
 # A medium-replay row is its rerun's replay buffer up to the rerun's own medium checkpoint: the buffer lives in
 # runs/ only, so on a machine that lost it the build stops here with the missing file's name.
 exec 8>runs/.sac-rerun.lock; flock 8; exec 8>&-
-for run in walker2d-mod hopper-mod hopper-high walker2d-high; do
+for run in hopper-mod hopper-high walker2d-mod walker2d-high; do
   data "$run-medium-replay" build --run-dir "runs/sac-$run-s0-rerun" --kind medium-replay
   bash scripts/row_queue.sh "$run-medium-replay" 12000 8000 auto
 done
+# hopper-mod's rerun then goes on to 300k (one worker) for medium-expert: its medium and best checkpoints, the
+# best at >= 2x the medium's return.
+flock runs/.sac-rerun.lock bash scripts/sac_queue.sh "lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000"
 # hopper-mod-medium-expert: the rerun's medium and best checkpoints, the best at >= 2x the medium's return.
 data hopper-mod-medium-expert build --run-dir runs/sac-hopper-mod-s0-rerun --kind medium-expert --steps 150000 --seed 0
 if expert_at_twice_medium hopper-mod-medium-expert; then

@@ -41,6 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     sac.add_argument("--checkpoint-every", type=int, default=10_000)
     sac.add_argument("--eval-episodes", type=int, default=5)
     sac.add_argument("--learning-starts", type=int, default=5_000)
+    sac.add_argument("--until-medium", action="store_true",
+                     help="stop once the saved replay buffer holds the medium checkpoint (what medium-replay "
+                          "needs; locomotion only, whose window is fixed by the expert reference), or at --steps")
 
     ro = sub.add_parser("rollout", help="roll out a numpy SAC actor (sampled actions unless --deterministic)")
     ro.add_argument("--actor", required=True, type=Path, help="an actors/step_NNNNNNNN.npz file")
@@ -92,10 +95,11 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parser.parse_args(argv)
     if args.command == "train-sac":
+        from .collection import MEDIUM_RANGE
         from .sac import train_sac
 
         train_sac(args.env, args.run_dir, args.steps, args.seed, args.checkpoint_every, args.eval_episodes,
-                  args.learning_starts)
+                  args.learning_starts, until_medium=MEDIUM_RANGE if args.until_medium else None)
         return 0
 
     from . import collection, datasets

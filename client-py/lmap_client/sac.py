@@ -5,6 +5,8 @@ a small numpy actor (``actors/step_NNNNNNNN.npz``, kept for dataset rebuilding) 
 evaluation results to ``progress.jsonl``. Running the same command again continues where it stopped;
 with only ``model.zip`` (a committed resume point, the buffer being too large to commit) it goes on
 from the networks with a buffer refilled by the current policy.
+With ``until_medium`` it stops as soon as the saved buffer holds the run's medium checkpoint (the first one in
+the window, ``collection.pick_medium``), which is all a medium-replay dataset needs of a run.
 Needs the ``train`` extra (torch and stable-baselines3); one torch thread, since two threads on two
 shared cores are many times slower.
 """
@@ -69,12 +71,36 @@ def refill_replay_buffer(model, env, steps: int, seed: int) -> None:  # type: ig
             obs, _ = env.reset()
 
 
+def medium_in_buffer(run_dir: Path, window: tuple[float, float]) -> bool:
+    """The run's medium checkpoint (window: fractions of the expert reference) lies before its last checkpoint,
+    so the buffer saved there holds it (a buffer saved at checkpoint N lacks step N's own transition)."""
+    from .collection import pick_medium
+
+    if not (run_dir / "progress.jsonl").exists():
+        return False
+    pick = pick_medium(run_dir, *window)
+    return pick["medium"] is not None and pick["medium"]["step"] < pick["last_step"]
+
+
 def train_sac(env_id: str, run_dir: Path, total_steps: int, seed: int, checkpoint_every: int,
-              eval_episodes: int, learning_starts: int) -> None:
+              eval_episodes: int, learning_starts: int, until_medium: tuple[float, float] | None = None) -> None:
+    """``until_medium``: stop at the first checkpoint whose saved buffer holds the medium one (window as
+    fractions of the expert reference, e.g. ``collection.MEDIUM_RANGE``), or at ``total_steps``."""
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
+    if until_medium is not None:
+        from . import scores
+
+        try:
+            scores.reference_scores(env_id)
+        except ValueError as e:
+            raise ValueError(f"until_medium: {env_id} has no frozen expert reference, so its medium window moves "
+                             f"with the run's best checkpoint; train to a fixed --steps ({e})") from None
+        if medium_in_buffer(run_dir, until_medium):
+            print(f"{run_dir}: the saved buffer already holds the medium checkpoint", flush=True)
+            return
     torch.set_num_threads(1)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "actors").mkdir(exist_ok=True)
@@ -123,6 +149,9 @@ def train_sac(env_id: str, run_dir: Path, total_steps: int, seed: int, checkpoin
                     f.write(json.dumps(line) + "\n")
                 print(f"[{env_id}] step {step:>8} | {rate:5.1f} steps/s | return det {line['det_mean']:8.1f} "
                       f"sto {line['sto_mean']:8.1f} | len {line['mean_length']:.0f}", flush=True)
+                if until_medium is not None and medium_in_buffer(run_dir, until_medium):
+                    print(f"[{env_id}] step {step:>8} | the saved buffer holds the medium checkpoint: stop", flush=True)
+                    return False
             return True
 
     remaining = total_steps - model.num_timesteps

@@ -196,3 +196,22 @@ def test_a_rollout_gives_the_same_rows_whatever_kernels_the_cpu_would_pick(tmp_p
     # The stand-in is a real difference: left to choose, those kernels give other rows from the first action.
     assert unpinned.metadata["blas_kernel"] == "Katmai" and unpinned.metadata["kernels_pinned"] == "no"
     assert not np.array_equal(unpinned.arrays["actions"][0], here.arrays["actions"][0])
+
+
+def test_until_medium_stops_once_the_saved_buffer_holds_the_medium_checkpoint(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("stable_baselines3")
+    from lmap_client.sac import train_sac
+
+    run = tmp_path / "run"
+    # A window of -10..10 x the expert reference holds any return: the first checkpoint (300) is "medium".
+    args = {"env_id": "lmap/HopperNoNoise-v0", "run_dir": run, "seed": 0, "checkpoint_every": 300,
+            "eval_episodes": 1, "learning_starts": 10_000, "until_medium": (-10.0, 10.0)}
+    train_sac(total_steps=3000, **args)
+    steps = [json.loads(line)["step"] for line in (run / "progress.jsonl").read_text().splitlines()]
+    assert steps == [300, 600]  # 600's buffer holds step 300's row
+    assert len(replay(run, 300)) == 300
+    train_sac(total_steps=3000, **args)  # run again: it has what it needs, nothing is trained
+    assert len((run / "progress.jsonl").read_text().splitlines()) == 2
+    with pytest.raises(ValueError, match="until_medium: lmap/HIVTreatment-v0 has no frozen expert reference"):
+        train_sac(total_steps=300, **{**args, "env_id": "lmap/HIVTreatment-v0", "run_dir": tmp_path / "hiv"})
