@@ -93,7 +93,8 @@ exec 5>runs/.sac-rerun.lock
 if flock -n 5; then
   if bash scripts/sac_queue.sh "$reruns"; then
     for run in hopper-mod hopper-high walker2d-mod walker2d-high; do
-      data "$run-medium-replay" build --run-dir "runs/sac-$run-s0-rerun" --kind medium-replay
+      # A rerun that reached its STEPS without a medium checkpoint leaves its error in the log; the queue goes on.
+      data "$run-medium-replay" build --run-dir "runs/sac-$run-s0-rerun" --kind medium-replay || true
     done
   else
     echo "$(date -u +%T) SAC reruns failed (the rest of the queue goes on)"
@@ -122,8 +123,7 @@ for run in hopper-mod hopper-high walker2d-mod walker2d-high; do
   data "$run-medium-replay" build --run-dir "runs/sac-$run-s0-rerun" --kind medium-replay
   bash scripts/row_queue.sh "$run-medium-replay" 12000 8000 auto
 done
-# hopper-mod's rerun then goes on to 300k (one worker) for medium-expert: its medium and best checkpoints, the
-# best at >= 2x the medium's return.
+# hopper-mod's rerun then goes on to 300k (one worker), for medium-expert.
 flock runs/.sac-rerun.lock bash scripts/sac_queue.sh "lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000"
 # hopper-mod-medium-expert: the rerun's medium and best checkpoints, the best at >= 2x the medium's return.
 data hopper-mod-medium-expert build --run-dir runs/sac-hopper-mod-s0-rerun --kind medium-expert --steps 150000 --seed 0
