@@ -3,6 +3,8 @@ defaults, ``compat = official``, no search) and each baseline, one line per run,
 s.e. pooled over all its seeds' episodes.
 
     python baselines/summarize.py walker2d-high-medium [more datasets ...] [--root DIR]
+    python baselines/summarize.py --quality [datasets ...]     # the quality table's rows and summary row
+
 
 It first files the evaluations that runs/ holds, each beside its kind's committed artifacts (a newer
 evaluation replaces the copy):
@@ -15,6 +17,13 @@ evaluation replaces the copy):
 and then reads the committed copies alone, so that a fresh clone prints the same tables. The pooled mean and
 s.e. (std(ddof=1)/sqrt(n) over all episodes, as lmap_client.scores.mean_stderr) are computed from each run's
 episode count, mean and s.e., which determine them exactly; the pooled CVaR needs every run's episodes.
+
+``--quality`` prints one line per dataset (every dataset of models/evaluations/ by default): lmap's three rows and the
+baselines at equal compute (the ``NNNcpu`` budget with the most runs), pooled, the data's own score (read from
+data/<ds>.hdf5 where it is there), and the issue's checks: the defaults ahead of the best baseline, at least
+MIN_GAIN ahead of their no-search ablation, and every training seed's defaults at or above the data. A row is
+complete with 3 seeds in every column and every baseline run at >= 90 % of its budget (committed.py); the summary
+line is the mean over the complete rows with normalized scores (the MuJoCo ones).
 """
 
 from __future__ import annotations
@@ -28,6 +37,8 @@ import shutil
 from collections import defaultdict
 from pathlib import Path
 
+from committed import SPENT_ENOUGH
+
 from lmap_client.scores import cvar
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,6 +49,9 @@ ORDER = {"defaults": 0, "official": 1, "nosearch": 2, "bc": 3, "iql": 4, "cql": 
 BASELINE_RUN = re.compile(r"^(?P<algo>[a-z]+)-s(?P<seed>\d+)(?:-(?P<budget>\d+(?:s|cpu)))?$")
 # lmap's rows are scripts/eval_lmap.py's ROWS.
 LMAP_RUN = re.compile(rf"^lmap-s(?P<seed>\d+)-(?P<row>{'|'.join(LMAP_ROWS)})$")
+BASELINES = ("BC", "IQL", "CQL")
+SEEDS = 3  # a complete row: every column at this many training seeds (issue #19)
+MIN_GAIN = 5.0  # the defaults' lead over their no-search ablation that a row aims at
 
 
 def method(name: str) -> tuple[int, str, str]:
@@ -85,17 +99,19 @@ def pool(parts: list[tuple[int, float, float]]) -> tuple[int, float, float]:
     return n, mean, math.sqrt(squares / (n - 1) / n)
 
 
-def table(root: Path, ds: str) -> str:
+Parts = dict[str, dict[str, list]]
+
+
+def collect(root: Path, ds: str) -> tuple[Parts, dict[str, int], list[str]]:
+    """Per method label, its runs' (n, mean, s.e.) of score, return and length, seeds, steps, CPU seconds spent
+    and episode returns; the labels' table order; the table's per-run lines."""
     evals = [p for d in (root / "models/evaluations" / ds, root / "baselines/policies" / ds)
              for p in d.glob("*.eval.json")]
     runs = sorted(((p, p.name.removesuffix(".eval.json")) for p in evals), key=lambda r: (*method(r[1])[:2], r[1]))
     if not runs:
         raise SystemExit(f"{ds}: no evaluations in models/evaluations/{ds} or baselines/policies/{ds}")
-    lines = [f"### {ds}", "",
-             "| method | seed | normalized score | return | length | latency p50 / p99 (ms) | iterations/decision "
-             "| steps | train (CPU s) |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    parts: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    lines = []
+    parts: Parts = defaultdict(lambda: defaultdict(list))
     order: dict[str, int] = {}
     for path, name in runs:
         rank, label, seed = method(name)
@@ -122,12 +138,22 @@ def table(root: Path, ds: str) -> str:
             steps = str(tr["steps"])
             cpu = f"{tr['train_cpu_s']:.0f}" if tr.get("train_cpu_s") else "—"
             p["steps"].append(tr["steps"])
+            p["cpu_spent"].append(tr.get("train_cpu_s") or 0.0)
         it = s.get("iterations_per_decision")
         iterations = f"{it['mean']:.1f}" if it else "—"
         score = f"{ns['mean']:.2f} ± {ns['stderr']:.2f}" if ns else "—"
         lines.append(f"| {label} | {seed} | {score} | {rt['mean']:.1f} ± {rt['stderr']:.1f} "
                      f"| {ln['mean']:.1f} ± {ln['stderr']:.1f} | {lat['p50']:.3f} / {lat['p99']:.3f} | {iterations} "
                      f"| {steps} | {cpu} |")
+    return parts, order, lines
+
+
+def table(root: Path, ds: str) -> str:
+    parts, order, runs = collect(root, ds)
+    lines = [f"### {ds}", "",
+             "| method | seed | normalized score | return | length | latency p50 / p99 (ms) | iterations/decision "
+             "| steps | train (CPU s) |",
+             "|---|---|---|---|---|---|---|---|---|", *runs]
     lines += ["", "| method | seeds x episodes | normalized score (pooled) | return (pooled) | CVaR0.1 return (pooled) "
               "| length (pooled) | steps |",
               "|---|---|---|---|---|---|---|"]
@@ -143,14 +169,111 @@ def table(root: Path, ds: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def data_score(root: Path, ds: str, normalized: bool) -> float | None:
+    """The data's own score (its complete episodes' mean, normalized where the row is), None without the file."""
+    path = root / "data" / f"{ds}.hdf5"
+    if not path.is_file():
+        return None
+    from lmap_client.datasets import read_dataset, summary
+
+    stats = summary(read_dataset(path))
+    return float(stats["normalized_mean" if normalized else "return_mean"])
+
+
+def equal_compute_budget(parts: Parts) -> str | None:
+    """The CPU-seconds budget ("2400") that most of the row's baseline runs were given."""
+    runs: dict[str, int] = defaultdict(int)
+    for label, p in parts.items():
+        if m := re.fullmatch(rf"(?:{'|'.join(BASELINES)}) \((\d+) CPU s\)", label):
+            runs[m[1]] += len(p["seeds"])
+    return max(runs, key=lambda b: (runs[b], int(b))) if runs else None
+
+
+def quality_row(root: Path, ds: str) -> dict:
+    """One dataset's cells of the quality table and the issue's checks on them."""
+    parts, _, _ = collect(root, ds)
+    lmap = [LMAP_ROWS[r] for r in ("defaults", "official", "nosearch")]
+    normalized = all(parts[label]["score"] for label in lmap)
+    key = "score" if normalized else "return"
+    budget = equal_compute_budget(parts)
+    columns = lmap + [f"{algo} ({budget} CPU s)" for algo in BASELINES]
+    row: dict = {"dataset": ds, "normalized": normalized, "budget": budget, "cells": {}, "seeds": {}, "missing": []}
+    for label in columns:
+        p = parts.get(label)
+        if not p or not p[key]:
+            row["cells"][label] = None
+            row["missing"].append(f"{label}: no runs")
+            continue
+        row["cells"][label] = pool(p[key])
+        row["seeds"][label] = len(p["seeds"])
+        if len(p["seeds"]) < SEEDS:
+            row["missing"].append(f"{label}: {len(p['seeds'])} of {SEEDS} seeds")
+        short = [c for c in p["cpu_spent"] if budget and c < SPENT_ENOUGH * float(budget)]
+        if short:
+            row["missing"].append(f"{label}: {len(short)} run(s) under {SPENT_ENOUGH:.0%} of the budget")
+    row["data"] = data_score(root, ds, normalized)
+    defaults, nosearch = row["cells"][lmap[0]], row["cells"][lmap[2]]
+    baselines = [(label, row["cells"][label]) for label in columns[3:] if row["cells"][label]]
+    row["complete"] = not row["missing"]
+    if defaults and baselines:
+        label, best = max(baselines, key=lambda b: b[1][1])
+        row["best_baseline"] = label.split(" ")[0]
+        row["lead"] = (defaults[1] - best[1], math.hypot(defaults[2], best[2]))
+    if defaults and nosearch:
+        row["gain"] = defaults[1] - nosearch[1]
+    if defaults:
+        row["worst_seed"] = min(m for _, m, _ in parts[lmap[0]][key])
+    checks = [row.get("lead", (-1.0, 0))[0] > 0, row.get("gain", -1.0) >= MIN_GAIN,
+              row["data"] is None or row.get("worst_seed", -math.inf) >= row["data"]]
+    row["verdict"] = ("✓" if all(checks) else "✗") if row["complete"] else "incomplete"
+    return row
+
+
+def quality(root: Path, datasets: list[str]) -> str:
+    rows = [quality_row(root, ds) for ds in datasets]
+    head = [*(LMAP_ROWS[r] for r in ("defaults", "official", "nosearch")), *BASELINES]
+    lines = ["| dataset | " + " | ".join(head) + " | the data | seeds (lmap; baselines at CPU s) "
+             "| lead over the best baseline (s.e.) | lead over no search | worst seed over the data | verdict |",
+             "|---|" + "---:|" * (len(head) + 1) + "---|---:|---:|---:|---|"]
+    for r in rows:
+        digits = 2 if r["normalized"] else 1
+        cells = [f"{c[1]:.{digits}f} ± {c[2]:.{digits}f}" if c else "—" for c in r["cells"].values()]
+        data = f"{r['data']:.{digits}f}" if r["data"] is not None else "—"
+        counts = list(r["seeds"].values())
+        seeds = f"{min(counts[:3], default=0)}; {min(counts[3:], default=0)}"
+        lead = "{:+.{d}f} ({:.1f} s.e.; {})".format(r["lead"][0], r["lead"][0] / r["lead"][1] if r["lead"][1] else 0,
+                                                  r["best_baseline"], d=digits) if "lead" in r else "—"
+        gain = f"{r['gain']:+.{digits}f}" if "gain" in r else "—"
+        worst = f"{r['worst_seed'] - r['data']:+.{digits}f}" if "worst_seed" in r and r["data"] is not None else "—"
+        verdict = r["verdict"] + (f": {'; '.join(r['missing'])}" if r["missing"] else "")
+        lines.append(f"| {r['dataset']} | {' | '.join(cells)} | {data} | {seeds} at {r['budget'] or '—'} | {lead} "
+                     f"| {gain} | {worst} | {verdict} |")
+    complete = [r for r in rows if r["complete"] and r["normalized"]]
+    if complete:
+        columns = [[c[1] for c in r["cells"].values()] for r in complete]
+        means = [sum(column) / len(complete) for column in zip(*columns, strict=True)]
+        data = [r["data"] for r in complete]
+        data_mean = f"{sum(data) / len(data):.2f}" if None not in data else "—"
+        lines.append(f"| **mean of the {len(complete)} complete rows with normalized scores** | "
+                     + " | ".join(f"{m:.2f}" for m in means) + f" | {data_mean} | | | | | |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("datasets", nargs="+")
+    ap.add_argument("datasets", nargs="*", help="with --quality, every dataset of models/evaluations/ by default")
     ap.add_argument("--root", type=Path, default=ROOT, help="the repository (default: this one)")
+    ap.add_argument("--quality", action="store_true", help="the quality table's rows and summary row instead")
     args = ap.parse_args(argv)
-    for ds in args.datasets:
+    datasets = args.datasets
+    if args.quality and not datasets:
+        kept = args.root / "models/evaluations"
+        datasets = sorted(d.name for d in kept.iterdir() if d.is_dir()) if kept.is_dir() else []
+    if not datasets:
+        ap.error("name a dataset (or --quality for all of them)")
+    for ds in datasets:
         file_new_evaluations(args.root, ds)
-    print("\n".join(table(args.root, ds) for ds in args.datasets))
+    print(quality(args.root, datasets) if args.quality else "\n".join(table(args.root, ds) for ds in datasets))
 
 
 if __name__ == "__main__":

@@ -78,3 +78,55 @@ def test_a_rows_evaluations_are_filed_and_pooled_over_all_episodes(tmp_path: Pat
     # A fresh clone has the committed copies only: the same tables.
     shutil.rmtree(tmp_path / "runs")
     assert summarize(tmp_path) == first
+
+
+def quality(root: Path, *datasets: str) -> list[list[str]]:
+    done = subprocess.run([sys.executable, str(ROOT / "baselines/summarize.py"), "--quality", *datasets,
+                           "--root", str(root)],
+                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "client-py")})
+    assert done.returncode == 0, done.stderr
+    lines = [line for line in done.stdout.splitlines()[2:] if line]  # past the header and the rule
+    return [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+
+
+def a_row(root: Path, lmap: dict[str, float], baselines: dict[str, float], seeds: int = 3,
+          spent: float = 498.5) -> None:
+    """Three lmap seeds of each row and `seeds` seeds of each baseline at 500 CPU s, 20 episodes each, whose
+    returns centre on the given means (normalized score = return / 10)."""
+    rng = np.random.default_rng(1)
+    for seed in range(3):
+        for which, mean in lmap.items():
+            evaluation(root / f"runs/eval/{DS}-s{seed}/{which}", list(rng.normal(mean, 50, size=20)))
+    policies = root / "baselines/policies" / DS
+    policies.mkdir(parents=True, exist_ok=True)
+    for algo, mean in baselines.items():
+        for seed in range(seeds):
+            evaluation(root / f"runs/baselines/eval/{DS}/{algo}-s{seed}-500cpu", list(rng.normal(mean, 50, size=20)))
+            (policies / f"{algo}-s{seed}-500cpu.train.json").write_text(json.dumps({"steps": 9000,
+                                                                                    "train_cpu_s": spent}))
+
+
+def test_the_quality_line_checks_a_row_as_the_issue_asks(tmp_path: Path) -> None:
+    a_row(tmp_path, {"defaults": 600, "official": 580, "nosearch": 400}, {"bc": 350, "iql": 450, "cql": 300})
+    row, summary = quality(tmp_path, DS)
+    assert row[0] == DS and row[8] == "3; 3 at 500"
+    assert row[9].endswith("s.e.; IQL)") and row[9].startswith("+1")  # about 60 - 45 = +15 normalized
+    assert float(row[10]) >= 5 and row[11] == "—"  # no data/ file here: the data's column is empty
+    assert row[12] == "✓"
+    assert summary[0].startswith("**mean of the 1 complete rows")
+    assert summary[1] == row[1].split(" ± ")[0]
+
+    # Level with the ablation: short of the 5 points the issue asks for.
+    a_row(tmp_path / "flat", {"defaults": 600, "official": 580, "nosearch": 590}, {"bc": 350, "iql": 450, "cql": 300})
+    assert quality(tmp_path / "flat", DS)[0][12] == "✗"
+    # A baseline with two seeds, or one that spent too little of its budget, leaves the row incomplete.
+    a_row(tmp_path / "two", {"defaults": 600, "official": 580, "nosearch": 400}, {"bc": 350, "iql": 450, "cql": 300},
+          seeds=2)
+    rows = quality(tmp_path / "two", DS)
+    assert rows[0][12] == "incomplete: BC (500 CPU s): 2 of 3 seeds; IQL (500 CPU s): 2 of 3 seeds; " \
+                          "CQL (500 CPU s): 2 of 3 seeds"
+    assert len(rows) == 1  # no complete row, no summary
+    a_row(tmp_path / "short", {"defaults": 600, "official": 580, "nosearch": 400}, {"bc": 350, "iql": 450, "cql": 300},
+          spent=400)
+    assert "under 90% of the budget" in quality(tmp_path / "short", DS)[0][12]
+
