@@ -5,7 +5,6 @@ s.e. pooled over all its seeds' episodes.
     python baselines/summarize.py walker2d-high-medium [more datasets ...] [--root DIR]
     python baselines/summarize.py --quality [datasets ...]     # the quality table's rows and summary row
 
-
 It first files the evaluations that runs/ holds, each beside its kind's committed artifacts (a newer
 evaluation replaces the copy):
 
@@ -13,15 +12,17 @@ evaluation replaces the copy):
         -> models/evaluations/<ds>/lmap-s<seed>-<row>.eval.json and .episodes.csv
     runs/baselines/eval/<ds>/<algo>-s<seed>[-<budget>]/    (baselines/run_queue.sh)
         -> baselines/policies/<ds>/<name>.eval.json and .episodes.csv (beside <name>.train.json)
+    data/<ds>.hdf5 (its `collect summary`: episodes, mean return, content digest)
+        -> models/evaluations/<ds>/data.json (kept when a rebuilt file's content differs: said on stderr)
 
 and then reads the committed copies alone, so that a fresh clone prints the same tables. The pooled mean and
 s.e. (std(ddof=1)/sqrt(n) over all episodes, as lmap_client.scores.mean_stderr) are computed from each run's
 episode count, mean and s.e., which determine them exactly; the pooled CVaR needs every run's episodes.
 
 ``--quality`` prints one line per dataset (every dataset of models/evaluations/ by default): lmap's three rows and the
-baselines at equal compute (the ``NNNcpu`` budget with the most runs), pooled, the data's own score (read from
-data/<ds>.hdf5 where it is there), and the issue's checks: the defaults ahead of the best baseline, at least
-MIN_GAIN ahead of their no-search ablation, and every training seed's defaults at or above the data. A row is
+baselines at equal compute (the ``NNNcpu`` budget with the most runs), pooled, the data's own score (its data.json),
+and the issue's checks: the defaults ahead of the best baseline, at least MIN_GAIN ahead of their no-search
+ablation, and every training seed's defaults at or above the data. A row is
 complete with 3 seeds in every column and every baseline run at >= 90 % of its budget (committed.py); the summary
 line is the mean over the complete rows with normalized scores (the MuJoCo ones).
 """
@@ -34,6 +35,7 @@ import json
 import math
 import re
 import shutil
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -87,6 +89,27 @@ def file_new_evaluations(root: Path, ds: str) -> None:
         shutil.copy2(results, kept)
         if (src / "episodes.csv").is_file():
             shutil.copy2(src / "episodes.csv", episodes)
+
+
+def file_data_summary(root: Path, ds: str) -> None:
+    """Files data/<ds>.hdf5's summary (``collect summary``: episodes, returns, content digest) as the row's
+    models/evaluations/<ds>/data.json, where the row has evaluations. A file whose content digest differs from the
+    filed one is another dataset than the one the row was measured on: said on stderr, and the filed copy stays."""
+    path, kept = root / "data" / f"{ds}.hdf5", root / "models/evaluations" / ds / "data.json"
+    if not path.is_file() or not kept.parent.is_dir():
+        return
+    if kept.is_file() and kept.stat().st_mtime >= path.stat().st_mtime:
+        return  # filed from this file (or a later one) already
+    from lmap_client.datasets import read_dataset, summary
+
+    stats = {"file": f"data/{ds}.hdf5", **summary(read_dataset(path))}
+    if kept.is_file():
+        filed = json.loads(kept.read_text())["content_sha256"]
+        if filed != stats["content_sha256"]:
+            print(f"{path}: content {stats['content_sha256']} is not the data this row was measured on ({filed}, "
+                  f"{kept}); {kept} is left as it is", file=sys.stderr)
+            return
+    kept.write_text(json.dumps(stats, indent=1) + "\n")
 
 
 def pool(parts: list[tuple[int, float, float]]) -> tuple[int, float, float]:
@@ -170,14 +193,12 @@ def table(root: Path, ds: str) -> str:
 
 
 def data_score(root: Path, ds: str, normalized: bool) -> float | None:
-    """The data's own score (its complete episodes' mean, normalized where the row is), None without the file."""
-    path = root / "data" / f"{ds}.hdf5"
-    if not path.is_file():
+    """The data's own score (its complete episodes' mean, normalized where the row is) from the row's filed
+    data.json; None where no machine has filed it yet."""
+    kept = root / "models/evaluations" / ds / "data.json"
+    if not kept.is_file():
         return None
-    from lmap_client.datasets import read_dataset, summary
-
-    stats = summary(read_dataset(path))
-    return float(stats["normalized_mean" if normalized else "return_mean"])
+    return float(json.loads(kept.read_text())["normalized_mean" if normalized else "return_mean"])
 
 
 def equal_compute_budget(parts: Parts) -> str | None:
@@ -273,6 +294,7 @@ def main(argv: list[str] | None = None) -> None:
         ap.error("name a dataset (or --quality for all of them)")
     for ds in datasets:
         file_new_evaluations(args.root, ds)
+        file_data_summary(args.root, ds)
     print(quality(args.root, datasets) if args.quality else "\n".join(table(args.root, ds) for ds in datasets))
 
 

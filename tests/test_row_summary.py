@@ -130,3 +130,36 @@ def test_the_quality_line_checks_a_row_as_the_issue_asks(tmp_path: Path) -> None
           spent=400)
     assert "under 90% of the budget" in quality(tmp_path / "short", DS)[0][12]
 
+
+
+def a_dataset(path: Path, reward: float) -> None:
+    """Two 50-step Hopper episodes, each step earning ``reward``."""
+    from lmap_client.datasets import finalize, write_dataset
+
+    n = 100
+    rng = np.random.default_rng(0)
+    terminals = np.zeros(n, bool)
+    terminals[[49, 99]] = True
+    arrays = {"observations": rng.normal(size=(n, 11)), "actions": rng.uniform(-1, 1, size=(n, 3)),
+              "next_observations": rng.normal(size=(n, 11)), "rewards": np.full(n, reward),
+              "terminals": terminals, "timeouts": np.zeros(n, bool)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_dataset(path, finalize(arrays, {"env_id": "lmap/HopperModNoise-v0"}), validate=False)
+
+
+def test_the_datas_summary_is_filed_and_a_rebuild_with_other_rows_is_told(tmp_path: Path) -> None:
+    a_row(tmp_path, {"defaults": 600, "official": 580, "nosearch": 400}, {"bc": 350, "iql": 450, "cql": 300})
+    a_dataset(tmp_path / f"data/{DS}.hdf5", reward=3.0)
+    summarize(tmp_path)
+    filed = json.loads((tmp_path / f"models/evaluations/{DS}/data.json").read_text())
+    assert filed["episodes"] == 2 and filed["return_mean"] == 150.0 and filed["content_sha256"].startswith("sha256:")
+    row = quality(tmp_path, DS)[0]
+    assert row[7] == f"{filed['normalized_mean']:.2f}" and row[11].startswith("+")  # the seeds score ~60, the data ~5
+
+    # A rebuild that gives other rows: said, and the row keeps the digest and score it was measured with.
+    os.utime(tmp_path / f"models/evaluations/{DS}/data.json", (0, 0))
+    a_dataset(tmp_path / f"data/{DS}.hdf5", reward=4.0)
+    done = subprocess.run([sys.executable, str(ROOT / "baselines/summarize.py"), DS, "--root", str(tmp_path)],
+                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "client-py")})
+    assert done.returncode == 0 and "is not the data this row was measured on" in done.stderr, done.stderr
+    assert json.loads((tmp_path / f"models/evaluations/{DS}/data.json").read_text()) == filed
