@@ -6,8 +6,8 @@
 # every item resumes or is skipped when done, here or in the repository (a fresh machine trains nothing that is
 # committed: models/evaluations/DATASET for lmap's seeds, baselines/committed.py for the baselines). A dataset
 # missing from data/ is built first by its rebuild command (docs/results.md), by one worker while the other waits.
-# The row this plan does not yet hold: walker2d-high-medium-expert, whose SAC run has no checkpoint at 2x its
-# medium return yet (see the status table).
+# Its last rows wait on SAC runs going on: hopper-mod's and walker2d-high's medium-expert are trained only where a
+# checkpoint reaches 2x the run's medium return (issue #19's rule).
 set -euo pipefail
 . "$(dirname "$0")/lowest_priority.sh"
 cd "$(dirname "$0")/.."
@@ -129,5 +129,12 @@ flock runs/.sac-rerun.lock bash scripts/sac_queue.sh "lmap/HopperModNoise-v0:sac
 data hopper-mod-medium-expert build --run-dir runs/sac-hopper-mod-s0-rerun --kind medium-expert --steps 150000 --seed 0
 if expert_at_twice_medium hopper-mod-medium-expert; then
   bash scripts/row_queue.sh hopper-mod-medium-expert 12000 8000 auto
+fi
+# walker2d-high-medium-expert: the committed run (stopped at 370k; best sampled since its 330k medium: 1,678.5) goes on
+# to 1M steps from its resume point, one worker (about 4.5 core-hours), for a checkpoint at >= 2x its medium return.
+flock runs/.sac-rerun.lock bash scripts/sac_queue.sh "lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0:1000000"
+data walker2d-high-medium-expert build --run-dir runs/sac-walker2d-high-s0 --kind medium-expert --steps 150000 --seed 0
+if expert_at_twice_medium walker2d-high-medium-expert; then
+  bash scripts/row_queue.sh walker2d-high-medium-expert 12000 8000 auto
 fi
 echo "$(date -u +%T) table queue done"
