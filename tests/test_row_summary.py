@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -163,3 +164,34 @@ def test_the_datas_summary_is_filed_and_a_rebuild_with_other_rows_is_told(tmp_pa
                           capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "client-py")})
     assert done.returncode == 0 and "is not the data this row was measured on" in done.stderr, done.stderr
     assert json.loads((tmp_path / f"models/evaluations/{DS}/data.json").read_text()) == filed
+
+
+def test_the_quality_tables_rows_are_what_the_committed_evaluations_give(tmp_path: Path) -> None:
+    """docs/results.md's quality table, where a row is complete, has the pooled cells `summarize.py --quality`
+    computes from the committed evaluations, and its summary row is their mean."""
+    for kept in ("models/evaluations", "baselines/policies"):
+        shutil.copytree(ROOT / kept, tmp_path / kept, ignore=shutil.ignore_patterns("*.npz"))
+    computed = quality(tmp_path)
+    docs = (ROOT / "docs/results.md").read_text().split("## Quality table", 1)[1].split("\n## ", 1)[0]
+    table = [[c.strip() for c in line.strip("|").split("|")] for line in docs.splitlines() if line.startswith("| ")]
+    minus = "\u2212"  # the docs' minus sign
+    first = re.compile(rf"[{minus}-]?\d+\.\d+ ± \d+\.\d+")
+
+    def cells(row: list[str]) -> list[str]:
+        found = [first.search(c) for c in row[1:7]]
+        return [m[0].replace(minus, "-") if m else c for m, c in zip(found, row[1:7], strict=True)]
+
+    complete = [r for r in computed if r[-1] in ("✓", "✗")]
+    assert complete, computed
+    for row in complete:
+        documented = [d for d in table if re.fullmatch(rf"{re.escape(row[0])}[⁰-⁹¹²³]*( \(raw return\)[⁰-⁹¹²³]*)?",
+                                                       d[0])]
+        assert len(documented) == 1, (row[0], [d[0] for d in table])
+        assert cells(documented[0]) == row[1:7], row[0]
+        assert row[-1] in documented[0][1], (row[0], documented[0][1])  # the defaults' cell carries the verdict
+    summary = [d for d in table if d[0].startswith("**mean of the")]
+    assert len(summary) == 1
+    rows = re.fullmatch(r"\*\*mean of the (\d+) complete rows with normalized scores\*\*", computed[-1][0])
+    assert rows, computed[-1]
+    assert summary[0][0].startswith(f"**mean of the {rows[1]} MuJoCo rows complete"), summary[0][0]
+    assert [c.strip("*") for c in summary[0][1:7]] == computed[-1][1:7]
