@@ -21,10 +21,10 @@ episode count, mean and s.e., which determine them exactly; the pooled CVaR need
 
 ``--quality`` prints one line per dataset (every dataset of models/evaluations/ by default): lmap's three rows and the
 baselines at equal compute (the ``NNNcpu`` budget with the most runs), pooled, the data's own score (its data.json),
-and the issue's checks: the defaults ahead of the best baseline, at least MIN_GAIN ahead of their no-search
-ablation, and every training seed's defaults at or above the data. A row is
-complete with 3 seeds in every column and every baseline run at >= 90 % of its budget (committed.py); the summary
-line is the mean over the complete rows with normalized scores (the MuJoCo ones).
+each training seed's defaults (the recipe's spread), and the issue's checks: the defaults ahead of the best
+baseline, at least MIN_GAIN ahead of their no-search ablation, and every training seed's defaults at or above the
+data. A row is complete with 3 seeds in every column and every baseline run at >= 90 % of its budget (committed.py);
+the summary line is the mean over the complete rows with normalized scores (the MuJoCo ones).
 """
 
 from __future__ import annotations
@@ -243,7 +243,8 @@ def quality_row(root: Path, ds: str) -> dict:
     if defaults and nosearch:
         row["gain"] = defaults[1] - nosearch[1]
     if defaults:
-        row["worst_seed"] = min(m for _, m, _ in parts[lmap[0]][key])
+        row["by_seed"] = sorted(zip(parts[lmap[0]]["seeds"], (m for _, m, _ in parts[lmap[0]][key]), strict=True))
+        row["worst_seed"] = min(m for _, m in row["by_seed"])
     checks = [row.get("lead", (-1.0, 0))[0] > 0, row.get("gain", -1.0) >= MIN_GAIN,
               row["data"] is None or row.get("worst_seed", -math.inf) >= row["data"]]
     row["verdict"] = ("✓" if all(checks) else "✗") if row["complete"] else "incomplete"
@@ -254,8 +255,9 @@ def quality(root: Path, datasets: list[str]) -> str:
     rows = [quality_row(root, ds) for ds in datasets]
     head = [*(LMAP_ROWS[r] for r in ("defaults", "official", "nosearch")), *BASELINES]
     lines = ["| dataset | " + " | ".join(head) + " | the data | seeds (lmap; baselines at CPU s) "
-             "| lead over the best baseline (s.e.) | lead over no search | worst seed over the data | verdict |",
-             "|---|" + "---:|" * (len(head) + 1) + "---|---:|---:|---:|---|"]
+             "| lead over the best baseline (s.e.) | lead over no search | worst seed over the data | defaults by seed "
+             "| verdict |",
+             "|---|" + "---:|" * (len(head) + 1) + "---|---:|---:|---:|---|---|"]
     for r in rows:
         digits = 2 if r["normalized"] else 1
         cells = [f"{c[1]:.{digits}f} ± {c[2]:.{digits}f}" if c else "—" for c in r["cells"].values()]
@@ -266,9 +268,10 @@ def quality(root: Path, datasets: list[str]) -> str:
                                                   r["best_baseline"], d=digits) if "lead" in r else "—"
         gain = f"{r['gain']:+.{digits}f}" if "gain" in r else "—"
         worst = f"{r['worst_seed'] - r['data']:+.{digits}f}" if "worst_seed" in r and r["data"] is not None else "—"
+        by_seed = ", ".join(f"s{seed} {m:.{digits}f}" for seed, m in r.get("by_seed", [])) or "—"
         verdict = r["verdict"] + (f": {'; '.join(r['missing'])}" if r["missing"] else "")
         lines.append(f"| {r['dataset']} | {' | '.join(cells)} | {data} | {seeds} at {r['budget'] or '—'} | {lead} "
-                     f"| {gain} | {worst} | {verdict} |")
+                     f"| {gain} | {worst} | {by_seed} | {verdict} |")
     complete = [r for r in rows if r["complete"] and r["normalized"]]
     if complete:
         columns = [[c[1] for c in r["cells"].values()] for r in complete]
@@ -276,7 +279,7 @@ def quality(root: Path, datasets: list[str]) -> str:
         data = [r["data"] for r in complete]
         data_mean = f"{sum(data) / len(data):.2f}" if None not in data else "—"
         lines.append(f"| **mean of the {len(complete)} complete rows with normalized scores** | "
-                     + " | ".join(f"{m:.2f}" for m in means) + f" | {data_mean} | | | | | |")
+                     + " | ".join(f"{m:.2f}" for m in means) + f" | {data_mean} | | | | | | |")
     return "\n".join(lines) + "\n"
 
 

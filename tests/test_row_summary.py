@@ -113,23 +113,24 @@ def test_the_quality_line_checks_a_row_as_the_issue_asks(tmp_path: Path) -> None
     assert row[0] == DS and row[8] == "3; 3 at 500"
     assert row[9].endswith("s.e.; IQL)") and row[9].startswith("+1")  # about 60 - 45 = +15 normalized
     assert float(row[10]) >= 5 and row[11] == "—"  # no data/ file here: the data's column is empty
-    assert row[12] == "✓"
+    assert [c.split()[0] for c in row[12].split(", ")] == ["s0", "s1", "s2"]  # each seed's defaults: the spread
+    assert row[-1] == "✓"
     assert summary[0].startswith("**mean of the 1 complete rows")
     assert summary[1] == row[1].split(" ± ")[0]
 
     # Level with the ablation: short of the 5 points the issue asks for.
     a_row(tmp_path / "flat", {"defaults": 600, "official": 580, "nosearch": 590}, {"bc": 350, "iql": 450, "cql": 300})
-    assert quality(tmp_path / "flat", DS)[0][12] == "✗"
+    assert quality(tmp_path / "flat", DS)[0][-1] == "✗"
     # A baseline with two seeds, or one that spent too little of its budget, leaves the row incomplete.
     a_row(tmp_path / "two", {"defaults": 600, "official": 580, "nosearch": 400}, {"bc": 350, "iql": 450, "cql": 300},
           seeds=2)
     rows = quality(tmp_path / "two", DS)
-    assert rows[0][12] == "incomplete: BC (500 CPU s): 2 of 3 seeds; IQL (500 CPU s): 2 of 3 seeds; " \
+    assert rows[0][-1] == "incomplete: BC (500 CPU s): 2 of 3 seeds; IQL (500 CPU s): 2 of 3 seeds; " \
                           "CQL (500 CPU s): 2 of 3 seeds"
     assert len(rows) == 1  # no complete row, no summary
     a_row(tmp_path / "short", {"defaults": 600, "official": 580, "nosearch": 400}, {"bc": 350, "iql": 450, "cql": 300},
           spent=400)
-    assert "under 90% of the budget" in quality(tmp_path / "short", DS)[0][12]
+    assert "under 90% of the budget" in quality(tmp_path / "short", DS)[0][-1]
 
 
 
