@@ -81,4 +81,4 @@ for seed in $seeds; do
   for algo in bc iql cql; do items="$items $algo:$seed:$budget"; done
 done
 bash baselines/run_queue.sh "$ds" "$items"
-echo "$(date -u +%T) row $ds done: python baselines/summarize.py $ds; the lmap rows in runs/eval/$ds-s*"
+echo "$(date -u +%T) row $ds done: python baselines/summarize.py $ds (files the rows; --quality $ds: its checks); the lmap rows in runs/eval/$ds-s*"
