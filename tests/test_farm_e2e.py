@@ -32,7 +32,8 @@ EPISODES = 6
 def replicas(tmp_path_factory):
     d = tmp_path_factory.mktemp("farm")
     ck = make_checkpoint(d)
-    servers = [Server(ck, d / f"server{i}.log") for i in range(2)]
+    # One precision on both: a replay may land on the other replica, and bf16 and f32 episodes differ.
+    servers = [Server(ck, d / f"server{i}.log", "--precision", "f32") for i in range(2)]
     try:
         for s in servers:
             s.wait_serving()

@@ -3,7 +3,10 @@
 //!
 //! `auto` (the server's default) runs bf16 only where both hold: the CPU multiplies bf16 natively
 //! (AMX-BF16 or AVX512-BF16) and one round of the model's own forward passes at representative
-//! batches is faster in bf16 than in f32 on the calling thread. Otherwise f32, the reference.
+//! batches is at least [`BF16_MIN_SPEEDUP`] times faster in bf16 than in f32 on the calling thread.
+//! Otherwise f32, the reference. The margin keeps a gain within the measurement's noise from
+//! deciding: on an AVX512-BF16 AMD EPYC bf16 measures 0.9–1.1× f32, so two replicas of one model
+//! started side by side under load had taken different precisions, and their episodes differed.
 //! Without native bf16 the products are emulated: on an AVX2-only AMD EPYC the engine's bf16
 //! decisions measured no faster than f32 and libtorch's bf16 matmul ran at 1 GFLOP/s against 80
 //! for f32 (`lmap-bench speedup`), so bf16 there only costs accuracy. An explicit `f32` or `bf16`
@@ -24,7 +27,7 @@ use crate::ModelError;
 /// The configured precision.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum PrecisionSetting {
-    /// bf16 where the CPU has native bf16 and it measures faster on the model; f32 elsewhere.
+    /// bf16 where the CPU has native bf16 and it measures at least `BF16_MIN_SPEEDUP` times faster on the model; f32 elsewhere.
     #[default]
     Auto,
     /// Exactly this precision.
@@ -131,8 +134,12 @@ pub struct Resolved {
     pub warning: Option<String>,
 }
 
+/// bf16's speedup over f32 that `auto` needs before it gives up f32's accuracy (AMX measures about
+/// 5×; a gain near 1× is noise and would make replicas of one model disagree).
+pub const BF16_MIN_SPEEDUP: f64 = 1.25;
+
 /// The decision. `measure` is called only for `auto` on a CPU with native bf16; bf16 wins only
-/// when strictly faster (a tie keeps the reference).
+/// when at least [`BF16_MIN_SPEEDUP`] times faster (anything less keeps the reference).
 pub fn choose<E>(
     setting: PrecisionSetting,
     cpu: CpuBf16,
@@ -169,12 +176,21 @@ pub fn choose<E>(
                 "on this model's shapes ({:.2} ms vs {:.2} ms)",
                 t.bf16_ms, t.f32_ms
             );
-            let (precision, reason) = if t.bf16_ms < t.f32_ms {
-                let ratio = t.f32_ms / t.bf16_ms;
+            let ratio = t.f32_ms / t.bf16_ms;
+            let (precision, reason) = if ratio >= BF16_MIN_SPEEDUP {
                 (
                     Precision::Bf16,
                     format!(
                         "auto: CPU has {}; bf16 {ratio:.1}× faster than f32 {times}",
+                        cpu.describe()
+                    ),
+                )
+            } else if t.bf16_ms < t.f32_ms {
+                (
+                    Precision::F32,
+                    format!(
+                        "auto: CPU has {}, but bf16 is only {ratio:.2}× faster than f32 {times}, \
+                         under the {BF16_MIN_SPEEDUP}× that pays for its lower accuracy",
                         cpu.describe()
                     ),
                 )
@@ -370,9 +386,19 @@ mod tests {
                 "{}",
                 r.reason
             );
-            // A tie keeps the reference.
+            // A tie keeps the reference, and so does a gain under the margin.
             let r = choose(PrecisionSetting::Auto, cpu, times(1.0, 1.0)).unwrap();
             assert_eq!(r.precision, Precision::F32);
+            let r = choose(PrecisionSetting::Auto, cpu, times(1.1, 1.0)).unwrap();
+            assert_eq!(r.precision, Precision::F32);
+            assert!(
+                r.reason.contains("bf16 is only 1.10× faster than f32")
+                    && r.reason.contains("under the 1.25×"),
+                "{}",
+                r.reason
+            );
+            let r = choose(PrecisionSetting::Auto, cpu, times(1.25, 1.0)).unwrap();
+            assert_eq!(r.precision, Precision::Bf16);
         }
         let r = choose(PrecisionSetting::Auto, AMX, times(2.0, 1.0)).unwrap();
         assert!(

@@ -416,7 +416,7 @@ pub struct Args {
     #[arg(long, env = "LMAP_INTRA_OP_THREADS")]
     pub intra_op_threads: Option<u32>,
     /// Inference precision: auto (bf16 only where the CPU has AMX-BF16/AVX512-BF16 and it
-    /// measures faster on the model), f32 or bf16 [default: auto].
+    /// measures at least 1.25× faster on the model), f32 or bf16 [default: auto].
     #[arg(long, env = "LMAP_PRECISION")]
     pub precision: Option<String>,
     /// Skip the warm-up forward passes.
