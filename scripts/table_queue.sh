@@ -13,14 +13,15 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 mkdir -p data runs/logs
 
-data() { # DATASET, then `python -m lmap_client.collect` arguments that build it
-  local ds=$1; shift
+data() { # DATASET, then `python -m lmap_client.collect` arguments that build it; fails as the build does
+  local ds=$1 rc=0; shift
   exec 8>"data/.$ds.lock"; flock 8
   if [ ! -f "data/$ds.hdf5" ]; then
     echo "$(date -u +%T) build data/$ds.hdf5: collect $*"
-    .venv/bin/python -m lmap_client.collect "$@" --out "data/$ds.hdf5"
+    .venv/bin/python -m lmap_client.collect "$@" --out "data/$ds.hdf5" || rc=$?
   fi
   exec 8>&-
+  return "$rc"
 }
 
 expert_at_twice_medium() { # DATASET: its expert checkpoint's return is >= 2x its medium one's (issue #19's rule)
@@ -117,10 +118,14 @@ bash scripts/row_queue.sh hopper-high-medium-expert 12000 8000 auto
 
 # The rows the SAC reruns give, once all four have stopped (a worker that did not run them waits on their lock).
 # A medium-replay row is its rerun's replay buffer up to the rerun's own medium checkpoint: the buffer lives in
-# runs/ only, so on a machine that lost it the build stops here with the missing file's name.
+# runs/ only, so on a machine that lost it the build fails with the missing file's name and the queue goes on to
+# the next row (the rows after these do not need the buffers).
 exec 8>runs/.sac-rerun.lock; flock 8; exec 8>&-
 for run in hopper-mod hopper-high walker2d-mod walker2d-high; do
-  data "$run-medium-replay" build --run-dir "runs/sac-$run-s0-rerun" --kind medium-replay
+  if ! data "$run-medium-replay" build --run-dir "runs/sac-$run-s0-rerun" --kind medium-replay; then
+    echo "$(date -u +%T) $run-medium-replay: not built (above), its row skipped"
+    continue
+  fi
   bash scripts/row_queue.sh "$run-medium-replay" 12000 8000 auto
 done
 # hopper-mod's rerun then goes on to 300k (one worker), for medium-expert.
