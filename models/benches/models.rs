@@ -6,6 +6,7 @@ use std::time::Instant;
 
 use lmap_models::checkpoint::{new_prior, new_vqvae, Checkpoint};
 use lmap_models::config::ModelConfig;
+use lmap_models::sgemm::{self, Kernel};
 use lmap_models::train::{AdamW, TrainConfig};
 use lmap_models::transformer::block_flops_per_token;
 use lmap_models::InferenceModel;
@@ -39,8 +40,27 @@ fn main() {
     let budget = if quick { 0.2 } else { 1.0 };
     lmap_models::set_threads(1);
     lmap_models::retain_freed_memory();
+    let process_kernel = sgemm::init().unwrap_or_else(|e| panic!("{e}"));
     tch::manual_seed(0);
     println!("lmap-models benchmark, 1 intra-op thread, fp32, hopper shapes (O=11, A=3, L=3)");
+    println!("{}", sgemm::describe());
+    for (m, n, k) in [(1024, 512, 128), (1024, 128, 512)] {
+        let mut gflops = Vec::new();
+        for kernel in [Kernel::Mkl, Kernel::Gemm] {
+            sgemm::set_kernel(kernel);
+            let a = Tensor::randn([m, k], (Kind::Float, Device::Cpu));
+            let b = Tensor::randn([k, n], (Kind::Float, Device::Cpu));
+            let t = time_it(budget / 2.0, || {
+                let _ = a.matmul(&b);
+            });
+            gflops.push(2.0 * (m * n * k) as f64 / t / 1e9);
+        }
+        println!(
+            "matmul [{m}×{k}]·[{k}×{n}] through libtorch: sgemm mkl {:.0} GFLOP/s, gemm {:.0} GFLOP/s ({:.2}×)",
+            gflops[0], gflops[1], gflops[1] / gflops[0]
+        );
+    }
+    sgemm::set_kernel(process_kernel);
     for preset in ["cpu", "paper"] {
         let model = ModelConfig::preset(preset).expect("preset");
         let m = lmap_models::measure::hopper_manifest(model.clone());
@@ -70,12 +90,6 @@ fn main() {
         let cfg = TrainConfig::default();
         let mut vq_train = vqvae;
         let mut opt = AdamW::new(&vq_vs);
-        let vq_step = time_it(budget * 2.0, || {
-            let l = vq_train.losses(&tokens, &terminal, &m.loss, true);
-            opt.zero_grad();
-            l.total.backward();
-            opt.clip_and_step(&cfg);
-        });
         let codes = Tensor::randint(
             model.codebook_size as i64,
             [batch, 2],
@@ -83,17 +97,37 @@ fn main() {
         );
         let states = Tensor::randn([batch, 11], (Kind::Float, Device::Cpu));
         let mut popt = AdamW::new(&prior_vs);
-        let prior_step = time_it(budget * 2.0, || {
-            let l = prior.loss(&codes, &states, true);
-            popt.zero_grad();
-            l.backward();
-            popt.clip_and_step(&cfg);
-        });
+        // One step of each model on each fp32 matrix-product kernel, side by side
+        // (`lmap_models::sgemm`); the process's own choice is restored after.
         let tok = (batch * 2) as f64;
+        let mut step_ms = Vec::new();
+        for kernel in [Kernel::Mkl, Kernel::Gemm] {
+            sgemm::set_kernel(kernel);
+            let vq_step = time_it(budget * 2.0, || {
+                let l = vq_train.losses(&tokens, &terminal, &m.loss, true);
+                opt.zero_grad();
+                l.total.backward();
+                opt.clip_and_step(&cfg);
+            });
+            let prior_step = time_it(budget * 2.0, || {
+                let l = prior.loss(&codes, &states, true);
+                popt.zero_grad();
+                l.backward();
+                popt.clip_and_step(&cfg);
+            });
+            println!(
+                "training (batch {batch} windows × 2 tokens), sgemm {}: vqvae {:.0} tokens/s ({:.1} ms/step), prior {:.0} tokens/s ({:.1} ms/step)",
+                kernel.name(), tok / vq_step, vq_step * 1e3, tok / prior_step, prior_step * 1e3
+            );
+            step_ms.push((vq_step, prior_step));
+        }
         println!(
-            "training (batch {batch} windows × 2 tokens): vqvae {:.0} tokens/s ({:.1} ms/step), prior {:.0} tokens/s ({:.1} ms/step)",
-            tok / vq_step, vq_step * 1e3, tok / prior_step, prior_step * 1e3
+            "training step, sgemm mkl / gemm: vqvae {:.2}×, prior {:.2}× (this process uses {})",
+            step_ms[0].0 / step_ms[1].0,
+            step_ms[0].1 / step_ms[1].1,
+            process_kernel.name()
         );
+        sgemm::set_kernel(process_kernel);
 
         // The two training kernels lmap writes itself, each beside libtorch's own on the same
         // shapes (the step's dropout masks and attention; `transformer::dropout` says why).
@@ -189,6 +223,30 @@ fn main() {
             println!(
                 "{b:>6} | {:>9.3} {:>10.1}      | {:>9.3} {:>10.1}      | {:>9.3} {:>10.1}      | {:>10.1}",
                 t1 * 1e3, f1 / t1 / 1e9, t2 * 1e3, f2 / t2 / 1e9, t3 * 1e3, f3 / t3 / 1e9, peak
+            );
+        }
+
+        // The engine's products go through the same sgemm_: decoder batches on each kernel.
+        for b in [1usize, 16, 256] {
+            let states: Vec<f32> = (0..b * 11)
+                .map(|i| ((i * 7919) % 13) as f32 / 6.0 - 1.0)
+                .collect();
+            let zs: Vec<u32> = (0..b).map(|i| (i % model.codebook_size) as u32).collect();
+            let mut ms = Vec::new();
+            for kernel in [Kernel::Mkl, Kernel::Gemm] {
+                sgemm::set_kernel(kernel);
+                ms.push(
+                    1e3 * time_it(budget, || {
+                        inf.decode(&states, &zs, Some(&zs)).expect("decode");
+                    }),
+                );
+            }
+            sgemm::set_kernel(process_kernel);
+            println!(
+                "decoder (s,z,z') at batch {b}, sgemm mkl / gemm: {:.3} / {:.3} ms ({:.2}×)",
+                ms[0],
+                ms[1],
+                ms[0] / ms[1]
             );
         }
 

@@ -16,6 +16,7 @@ pub mod measure;
 pub mod official;
 pub mod precision;
 pub mod prior;
+pub mod sgemm;
 pub mod synthetic;
 pub mod torch_file;
 pub mod train;

@@ -527,6 +527,7 @@ fn load_tokens(path: &Path, env: &EnvConfig) -> Result<(TokenDataset, String)> {
         tokens.len(),
         env.tokens_per_window
     );
+    eprintln!("{}", lmap_models::sgemm::describe());
     Ok((tokens, file_digest(path)?))
 }
 
@@ -553,6 +554,7 @@ fn main() -> Result<()> {
     // SAFETY: restoring a signal's default disposition before any thread exists.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let cli = Cli::parse();
+    lmap_models::sgemm::init().map_err(anyhow::Error::msg)?;
     lmap_models::set_threads(cli.threads);
     lmap_models::retain_freed_memory();
     match cli.command {

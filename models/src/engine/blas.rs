@@ -1,8 +1,9 @@
 //! Every foreign call and every `unsafe` block of the engine, behind safe functions.
 //!
-//! The matrix products are MKL's BLAS, inside libtorch_cpu (the pinned x86-64 wheel is built with
-//! MKL): row-major products with f32 outputs accumulated in place, which libtorch's tensor API
-//! cannot give. The wrappers check every slice length against the dimensions and convert the
+//! The matrix products are BLAS's: f32 through lmap's `sgemm_` (`crate::sgemm`: MKL's or the gemm
+//! crate's kernels, whichever the process chose), bf16 MKL's, inside libtorch_cpu (the pinned
+//! x86-64 wheel is built with MKL): row-major products with f32 outputs accumulated in place,
+//! which libtorch's tensor API cannot give. The wrappers check every slice length against the dimensions and convert the
 //! dimensions to BLAS's `i32` with `i32::try_from`; a violation is a bug in the caller (the
 //! engine sizes every buffer itself), so it panics with a message that names the argument, as the
 //! engine's other internal checks do.
@@ -25,21 +26,6 @@ extern "C" {
         beta: f32,
         c: *mut f32,
         ldc: i32,
-    );
-    fn sgemm_(
-        transa: *const u8,
-        transb: *const u8,
-        m: *const i32,
-        n: *const i32,
-        k: *const i32,
-        alpha: *const f32,
-        a: *const f32,
-        lda: *const i32,
-        b: *const f32,
-        ldb: *const i32,
-        beta: *const f32,
-        c: *mut f32,
-        ldc: *const i32,
     );
 }
 
@@ -86,9 +72,9 @@ pub(super) fn sgemm(
     // and writes c only inside the slices; c is borrowed mutably, so it aliases neither input.
     // Every scalar argument points at a live local, read during the call only.
     unsafe {
-        sgemm_(
-            b"T".as_ptr(),
-            b"N".as_ptr(),
+        crate::sgemm::sgemm_(
+            b"T".as_ptr().cast(),
+            b"N".as_ptr().cast(),
             &rows,
             &cols,
             &ki,

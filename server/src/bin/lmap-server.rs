@@ -44,6 +44,7 @@ async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
     let shutdown = shutdown_signal()?;
     tokio::pin!(shutdown);
     tracing::info!(config = ?cfg, "effective configuration");
+    tracing::info!("{}", lmap_models::sgemm::describe());
     // The recorder first: a model's planner threads start its series when they start.
     if cfg.metrics {
         let handle = lmap_server::metrics::install().context("installing the metrics recorder")?;
@@ -105,6 +106,10 @@ async fn run(cfg: ServerConfig) -> anyhow::Result<()> {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    if let Err(e) = lmap_models::sgemm::init() {
+        eprintln!("lmap-server: {e}");
+        return ExitCode::from(2);
+    }
     let cfg = match ServerConfig::load(&args) {
         Ok(c) => c,
         Err(e) => {
