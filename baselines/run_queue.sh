@@ -12,6 +12,7 @@
 set -euo pipefail
 . "$(dirname "$0")/../scripts/lowest_priority.sh"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
+. "$(dirname "$0")/../scripts/sgemm_preload.sh"
 ds=$1; shift
 # Evaluate in the environment the dataset was collected in (its metadata/env_id).
 env=$(.venv/bin/python -m lmap_client.collect summary "data/$ds.hdf5" | .venv/bin/python -c "import json,sys; print(json.load(sys.stdin)['env_id'])")
@@ -43,7 +44,7 @@ for item in $1; do
   fi
   if [ ! -f "$run/train.json" ]; then
     echo "$(date -u +%T) train $ds $name steps=$steps"
-    .venv-baselines/bin/python baselines/train_d3rlpy.py --algo "$algo" --data "data/$ds.hdf5" --seed "$seed" \
+    with_lmap_sgemm .venv-baselines/bin/python baselines/train_d3rlpy.py --algo "$algo" --data "data/$ds.hdf5" --seed "$seed" \
       "${budget[@]}" --save-interval 5 --out "$run" > "$run/train.log" 2>&1
   fi
   cp "$run/policy.npz" "$pol/$name.npz"

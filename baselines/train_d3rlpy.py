@@ -304,6 +304,8 @@ def main() -> int:
         "versions": {"d3rlpy": d3rlpy.__version__, "torch": torch.__version__, "numpy": np.__version__,
                      "python": platform.python_version()},
         "threads": {"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
+        # lmap's sgemm_ when the queue preloads it (scripts/sgemm_preload.sh): the kernels torch's products ran on.
+        "ld_preload": os.environ.get("LD_PRELOAD") or None,
         "command": " ".join(sys.argv),
         "wall_budget_s": args.wall_seconds,
         "cpu_budget_s": args.cpu_seconds,

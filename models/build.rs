@@ -4,7 +4,7 @@ fn main() {
     if let Some(lib) = std::env::var_os("DEP_TCH_LIBTORCH_LIB") {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.to_string_lossy());
     }
-    // Puts lmap's sgemm_ in the dynamic symbol table, so that libtorch's matrix products bind to it
-    // (lmap_models::sgemm says why).
-    println!("cargo:rustc-link-arg=-Wl,--export-dynamic-symbol=sgemm_");
+    // Links lmap's sgemm_ and puts it in the dynamic symbol table, so that libtorch's matrix products
+    // bind to it (lmap_sgemm says why).
+    println!("cargo:rustc-link-arg=-Wl,--undefined=sgemm_,--export-dynamic-symbol=sgemm_");
 }

@@ -14,6 +14,7 @@
 set -euo pipefail
 . "$(dirname "$0")/lowest_priority.sh"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
+. "$(dirname "$0")/sgemm_preload.sh"
 [ $# -eq 1 ] || { echo "usage: $0 \"ENV_ID:RUN_NAME:STEPS ...\"" >&2; exit 2; }
 for item in $1; do
   IFS=: read -r env name steps until <<<"$item"
@@ -32,7 +33,7 @@ for item in $1; do
     [ -f "$committed/config.json" ] && cp "$committed/config.json" "runs/$name/"
     echo "$(date -u +%T) resuming $name from $committed/resume/model.zip"
   fi
-  .venv/bin/python -m lmap_client.collect train-sac --env "$env" --run-dir "runs/$name" \
+  with_lmap_sgemm .venv/bin/python -m lmap_client.collect train-sac --env "$env" --run-dir "runs/$name" \
     --steps "$steps" --seed 0 "${stop[@]}"
 done
 echo "$(date -u +%T) queue done"

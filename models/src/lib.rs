@@ -16,12 +16,13 @@ pub mod measure;
 pub mod official;
 pub mod precision;
 pub mod prior;
-pub mod sgemm;
 pub mod synthetic;
 pub mod torch_file;
 pub mod train;
 pub mod transformer;
 pub mod vqvae;
+
+pub use lmap_sgemm as sgemm;
 
 pub use checkpoint::{Checkpoint, Manifest};
 pub use config::{EnvConfig, ModelConfig, TokenShape};

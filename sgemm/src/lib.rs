@@ -11,7 +11,13 @@
 //! own kernels; on AVX2-only CPUs gemm has not been measured ahead). `LMAP_SGEMM=mkl|gemm|auto`
 //! overrides the choice. Under gemm, the shapes where gemm's kernels lose (a transposed A with few
 //! columns of C, see `gemm_is_faster`) still go to MKL, and so does a call made while MKL may use
-//! more than one thread (gemm runs on the calling thread only). One kernel per process keeps its runs reproducible: the two
+//! more than one thread (gemm runs on the calling thread only).
+//!
+//! The same library built as a cdylib (`target/release/liblmap_sgemm.so`) is preloaded into the Python
+//! processes that train with torch (SAC behaviour policies, the d3rlpy baselines:
+//! `scripts/sgemm_preload.sh`), whose torch loads MKL the same way: both sides of an equal-compute
+//! comparison then run the same products. There MKL is found through libtorch_cpu's handle, and a
+//! process without torch never calls in. One kernel per process keeps its runs reproducible: the two
 //! kernels' sums differ in their last bits.
 
 use std::ffi::{c_char, c_void};
@@ -133,6 +139,12 @@ pub fn calls() -> u64 {
     CALLS.load(Ordering::Relaxed)
 }
 
+/// [`calls`] for a process that preloads this library (tests/test_sgemm_preload.py reads it).
+#[no_mangle]
+pub extern "C" fn lmap_sgemm_calls() -> u64 {
+    calls()
+}
+
 /// Whether libtorch's products reach [`sgemm_`]: the process's global `sgemm_` is this one, which
 /// needs the binary to export it (build.rs). Where it is not, libtorch stays on MKL.
 pub fn interposed() -> bool {
@@ -176,28 +188,45 @@ type SgemmFn = unsafe extern "C" fn(
     *const i32,
 );
 
-/// MKL's `sgemm_`: the next definition after this binary's, in libtorch_cpu.
-fn mkl_sgemm() -> SgemmFn {
-    static NEXT: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    let addr = *NEXT.get_or_init(|| {
-        // SAFETY: dlsym with a NUL-terminated name only looks the symbol up.
-        let p = unsafe { libc::dlsym(libc::RTLD_NEXT, c"sgemm_".as_ptr()) };
-        assert!(
-            !p.is_null() && !std::ptr::eq(p, sgemm_ as *const c_void),
-            "sgemm_: no BLAS after lmap's own (libtorch_cpu is not loaded?)"
+/// The address of MKL's `name` in this process: the next definition after lmap's own (libtorch_cpu,
+/// where a binary links it), else libtorch_cpu's where torch loaded it out of the global scope
+/// (Python loads extension modules `RTLD_LOCAL`, beyond `RTLD_NEXT`'s reach); `None` without it.
+fn mkl_symbol(name: &std::ffi::CStr) -> Option<usize> {
+    let own = sgemm_ as *const c_void;
+    // SAFETY: dlsym and dlopen with NUL-terminated names only look up; RTLD_NOLOAD loads nothing.
+    unsafe {
+        let next = libc::dlsym(libc::RTLD_NEXT, name.as_ptr());
+        if !next.is_null() && !std::ptr::eq(next, own) {
+            return Some(next as usize);
+        }
+        let torch = libc::dlopen(
+            c"libtorch_cpu.so".as_ptr(),
+            libc::RTLD_NOLOAD | libc::RTLD_LAZY,
         );
-        p as usize
-    });
-    // SAFETY: the address is the `sgemm_` of libtorch_cpu's MKL, whose signature is BLAS's.
-    unsafe { std::mem::transmute::<usize, SgemmFn>(addr) }
+        if torch.is_null() {
+            return None;
+        }
+        let p = libc::dlsym(torch, name.as_ptr());
+        (!p.is_null() && !std::ptr::eq(p, own)).then_some(p as usize)
+    }
 }
 
+/// MKL's `sgemm_`, looked up at the first product (torch is loaded by then).
+fn mkl_sgemm() -> Option<SgemmFn> {
+    static MKL: std::sync::OnceLock<Option<usize>> = std::sync::OnceLock::new();
+    let addr = (*MKL.get_or_init(|| mkl_symbol(c"sgemm_")))?;
+    // SAFETY: the address is the `sgemm_` of libtorch_cpu's MKL, whose signature is BLAS's.
+    Some(unsafe { std::mem::transmute::<usize, SgemmFn>(addr) })
+}
+
+/// The threads MKL may use on this thread (1 where MKL is absent).
 fn mkl_max_threads() -> i32 {
-    extern "C" {
-        fn mkl_get_max_threads() -> i32;
+    static F: std::sync::OnceLock<Option<usize>> = std::sync::OnceLock::new();
+    match *F.get_or_init(|| mkl_symbol(c"mkl_get_max_threads")) {
+        // SAFETY: MKL's service function takes no arguments and only reads its settings.
+        Some(addr) => unsafe { std::mem::transmute::<usize, extern "C" fn() -> i32>(addr)() },
+        None => 1,
     }
-    // SAFETY: MKL's service function takes no arguments and only reads its settings.
-    unsafe { mkl_get_max_threads() }
 }
 
 /// Whether gemm is the faster of the two for a call of this shape (on the CPUs it is chosen for).
@@ -330,11 +359,20 @@ pub unsafe fn sgemm_on(
         return;
     }
     let (ta, tb) = (transa as c_char, transb as c_char);
-    // SAFETY: the same arguments, by pointer to live locals, to MKL's routine of BLAS's contract.
-    unsafe {
-        mkl_sgemm()(
-            &ta, &tb, &m, &n, &k, &alpha, a, &lda, b, &ldb, &beta, c, &ldc,
-        )
+    match mkl_sgemm() {
+        // SAFETY: the same arguments, by pointer to live locals, to MKL's routine of BLAS's contract.
+        Some(mkl) => unsafe {
+            mkl(
+                &ta, &tb, &m, &n, &k, &alpha, a, &lda, b, &ldb, &beta, c, &ldc,
+            )
+        },
+        // What BLAS's xerbla says, without its exit: a preloaded library must not end its host.
+        None if kernel == Kernel::Gemm => eprintln!(
+            "sgemm_: invalid argument (transa {:?}, transb {:?}, m {m}, n {n}, k {k}, lda {lda}, \
+             ldb {ldb}, ldc {ldc}); C left unchanged",
+            transa as char, transb as char
+        ),
+        None => panic!("sgemm_on(Mkl): MKL is not loaded in this process"),
     }
 }
 
@@ -376,10 +414,12 @@ pub unsafe extern "C" fn sgemm_(
             *ldc,
         )
     };
-    let kernel = match kernel() {
-        Kernel::Gemm if gemm_is_faster(ta, n, k) && mkl_max_threads() <= 1 => Kernel::Gemm,
-        _ => Kernel::Mkl,
+    let gemm = match kernel() {
+        _ if mkl_sgemm().is_none() => true,
+        Kernel::Gemm => gemm_is_faster(ta, n, k) && mkl_max_threads() <= 1,
+        Kernel::Mkl => false,
     };
+    let kernel = if gemm { Kernel::Gemm } else { Kernel::Mkl };
     // SAFETY: the caller's contract, passed on.
     unsafe { sgemm_on(kernel, ta, tb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc) }
 }
@@ -387,55 +427,67 @@ pub unsafe extern "C" fn sgemm_(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::{Rng, SeedableRng};
 
-    /// MKL's routine, whatever the process's kernel.
+    /// C = alpha·op(A)·op(B) + beta·C by its definition, in f64 (column-major; C not read when
+    /// beta is 0).
     #[allow(clippy::too_many_arguments)]
-    fn mkl(
+    fn reference(
         ta: u8,
         tb: u8,
-        m: i32,
-        n: i32,
-        k: i32,
+        (m, n, k): (usize, usize, usize),
         alpha: f32,
         a: &[f32],
-        lda: i32,
+        lda: usize,
         b: &[f32],
-        ldb: i32,
+        ldb: usize,
         beta: f32,
         c: &mut [f32],
-        ldc: i32,
+        ldc: usize,
     ) {
-        // SAFETY: the test sizes every buffer for its dimensions (`size`).
-        unsafe {
-            sgemm_on(
-                Kernel::Mkl,
-                ta,
-                tb,
-                m,
-                n,
-                k,
-                alpha,
-                a.as_ptr(),
-                lda,
-                b.as_ptr(),
-                ldb,
-                beta,
-                c.as_mut_ptr(),
-                ldc,
-            )
+        let at = |i: usize, l: usize| {
+            if ta == b'N' {
+                a[i + l * lda]
+            } else {
+                a[l + i * lda]
+            }
+        };
+        let bt = |l: usize, j: usize| {
+            if tb == b'N' {
+                b[l + j * ldb]
+            } else {
+                b[j + l * ldb]
+            }
+        };
+        for j in 0..n {
+            for i in 0..m {
+                let dot: f64 = (0..k)
+                    .map(|l| f64::from(at(i, l)) * f64::from(bt(l, j)))
+                    .sum();
+                let old = if beta == 0.0 {
+                    0.0
+                } else {
+                    f64::from(beta) * f64::from(c[i + j * ldc])
+                };
+                c[i + j * ldc] = (f64::from(alpha) * dot + old) as f32;
+            }
         }
     }
 
     /// Elements a column-major `rows × cols` (after op) operand with leading dimension `ld` spans.
     fn size(trans: u8, rows: usize, cols: usize, ld: usize) -> usize {
-        let stored_cols = if trans == b'N' { cols } else { rows };
-        ld * stored_cols.max(1)
+        ld * if trans == b'N' { cols } else { rows }.max(1)
     }
 
     #[test]
-    fn gemm_matches_mkl_on_every_transpose_scale_and_leading_dimension() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    fn gemm_computes_blas_products_for_every_transpose_scale_and_leading_dimension() {
+        let mut seed = 7u64;
+        let mut uniform = move || {
+            // xorshift64*: test data only.
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        };
         let mut cases = 0;
         for &(m, n, k) in &[
             (1, 1, 1),
@@ -447,59 +499,61 @@ mod tests {
             for ta in [b'N', b'T'] {
                 for tb in [b'N', b'T'] {
                     for &(alpha, beta) in &[(1.0f32, 0.0f32), (1.0, 1.0), (-0.5, 2.0), (0.0, 0.5)] {
-                        let pad = rng.random_range(0..3usize);
+                        let pad = cases % 3;
                         let lda = if ta == b'N' { m } else { k } + pad;
                         let ldb = if tb == b'N' { k } else { n } + pad;
                         let ldc = m + pad;
-                        let gen = |len: usize, rng: &mut rand_chacha::ChaCha8Rng| -> Vec<f32> {
-                            (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
-                        };
-                        let a = gen(size(ta, m, k, lda), &mut rng);
-                        let b = gen(size(tb, k, n, ldb), &mut rng);
-                        let mut c_mkl = gen(ldc * n, &mut rng);
+                        let a: Vec<f32> = (0..size(ta, m, k, lda)).map(|_| uniform()).collect();
+                        let b: Vec<f32> = (0..size(tb, k, n, ldb)).map(|_| uniform()).collect();
+                        let mut want: Vec<f32> = (0..ldc * n).map(|_| uniform()).collect();
                         if beta == 0.0 {
                             // BLAS does not read C when beta is 0: NaN must not come through.
-                            c_mkl.iter_mut().for_each(|x| *x = f32::NAN);
+                            want.iter_mut().for_each(|x| *x = f32::NAN);
                         }
-                        let mut c_gemm = c_mkl.clone();
-                        let dims = (m as i32, n as i32, k as i32);
-                        mkl(
-                            ta, tb, dims.0, dims.1, dims.2, alpha, &a, lda as i32, &b, ldb as i32,
-                            beta, &mut c_mkl, ldc as i32,
+                        let mut got = want.clone();
+                        reference(
+                            ta,
+                            tb,
+                            (m, n, k),
+                            alpha,
+                            &a,
+                            lda,
+                            &b,
+                            ldb,
+                            beta,
+                            &mut want,
+                            ldc,
                         );
                         // SAFETY: the buffers are sized for these dimensions.
                         let done = unsafe {
                             gemm_sgemm(
                                 ta,
                                 tb,
-                                dims.0,
-                                dims.1,
-                                dims.2,
+                                m as i32,
+                                n as i32,
+                                k as i32,
                                 alpha,
                                 a.as_ptr(),
                                 lda as i32,
                                 b.as_ptr(),
                                 ldb as i32,
                                 beta,
-                                c_gemm.as_mut_ptr(),
+                                got.as_mut_ptr(),
                                 ldc as i32,
                             )
                         };
-                        assert!(done);
+                        assert!(done, "gemm rejected valid arguments");
                         for j in 0..n {
                             for i in 0..ldc {
-                                let (x, y) = (c_mkl[i + j * ldc], c_gemm[i + j * ldc]);
+                                let (x, y) = (want[i + j * ldc], got[i + j * ldc]);
                                 if i >= m {
-                                    // Padding rows are not C's: neither routine touches them.
-                                    assert!(
-                                        x == y || (x.is_nan() && y.is_nan()),
-                                        "padding changed"
-                                    );
+                                    // Rows past m are not C's: nothing may write them.
+                                    assert!(x.to_bits() == y.to_bits(), "padding changed");
                                     continue;
                                 }
                                 assert!(
                                     (x - y).abs() <= 1e-4 * (1.0 + x.abs()),
-                                    "{m}x{n}x{k} {} {} α {alpha} β {beta}: C[{i},{j}] mkl {x} gemm {y}",
+                                    "{m}x{n}x{k} {} {} α {alpha} β {beta}: C[{i},{j}] = {y}, want {x}",
                                     ta as char, tb as char
                                 );
                             }
@@ -538,23 +592,6 @@ mod tests {
         assert!(rejected(b'N', 2, 1, &mut c), "lda below m");
         assert!(rejected(b'N', -1, 2, &mut c), "negative m");
         assert_eq!(c, vec![0.0; 4]);
-    }
-
-    #[test]
-    fn libtorchs_products_come_through_lmaps_sgemm() {
-        assert!(
-            interposed(),
-            "the test binary does not export sgemm_ (models/build.rs)"
-        );
-        let before = calls();
-        let a = tch::Tensor::ones([64, 32], (tch::Kind::Float, tch::Device::Cpu));
-        let b = tch::Tensor::ones([32, 16], (tch::Kind::Float, tch::Device::Cpu));
-        let c = a.matmul(&b);
-        assert!(
-            calls() > before,
-            "libtorch's matmul did not call lmap's sgemm_"
-        );
-        assert_eq!(c.double_value(&[3, 5]), 32.0);
     }
 
     #[test]
