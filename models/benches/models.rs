@@ -176,7 +176,7 @@ fn main() {
             heads: Vec::new(),
         };
         // Every row computed (no prefix sharing, no merging): the model's own cost per row.
-        let inf = InferenceModel::with_options(
+        let mut inf = InferenceModel::with_options(
             ckpt,
             lmap_models::inference::InferenceOptions::full_work(),
         );
@@ -234,7 +234,9 @@ fn main() {
             let zs: Vec<u32> = (0..b).map(|i| (i % model.codebook_size) as u32).collect();
             let mut ms = Vec::new();
             for kernel in [Kernel::Mkl, Kernel::Gemm] {
+                // Packed for each kernel: the engine lays its f32 weights out for the kernel.
                 sgemm::set_kernel(kernel);
+                inf.repack();
                 ms.push(
                     1e3 * time_it(budget, || {
                         inf.decode(&states, &zs, Some(&zs)).expect("decode");
@@ -242,6 +244,7 @@ fn main() {
                 );
             }
             sgemm::set_kernel(process_kernel);
+            inf.repack();
             println!(
                 "decoder (s,z,z') at batch {b}, sgemm mkl / gemm: {:.3} / {:.3} ms ({:.2}×)",
                 ms[0],

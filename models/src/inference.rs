@@ -216,6 +216,12 @@ impl InferenceModel {
         }
     }
 
+    /// Packs the weights again, in the layout the process's sgemm kernel now prefers (the
+    /// benchmark's side-by-side runs switch kernels; a server packs once).
+    pub fn repack(&mut self) {
+        self.inference.packed = Arc::new(PackedModel::new(&self.checkpoint, self.options()));
+    }
+
     /// The inference alone, the checkpoint's tensors freed.
     pub fn into_inference(self) -> Inference {
         self.inference

@@ -53,10 +53,13 @@ fn checked((a, w, c): (usize, usize, usize), m: usize, n: usize, k: usize) -> (i
     (mi, ni, ki)
 }
 
-/// c [m, n] (+)= a [m, k] · wᵀ in f32, w [n, k] row-major; `accumulate` adds onto c.
+/// c [m, n] (+)= a [m, k] · wᵀ in f32, w [n, k] row-major, or [k, n] row-major where `w_in_out`;
+/// `accumulate` adds onto c.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn sgemm(
     a: &[f32],
     w: &[f32],
+    w_in_out: bool,
     c: &mut [f32],
     m: usize,
     n: usize,
@@ -64,23 +67,25 @@ pub(super) fn sgemm(
     accumulate: bool,
 ) {
     let (mi, ni, ki) = checked((a.len(), w.len(), c.len()), m, n, k);
-    // Column-major BLAS: cᵀ [n, m] = w [n, k] (stored as its transpose) · aᵀ.
+    // Column-major BLAS: cᵀ [n, m] = W [n, k] · aᵀ, W read from w [n, k] row-major as its
+    // transpose (`T`, leading dimension k), or from w [k, n] row-major as itself (`N`, n).
     let (rows, cols) = (ni, mi);
+    let (trans_w, ld_w) = if w_in_out { (b"N", ni) } else { (b"T", ki) };
     let beta = if accumulate { 1.0f32 } else { 0.0 };
     // SAFETY: `checked` proved a.len() = m·k, w.len() = n·k and c.len() = m·n with every
-    // dimension within i32, so with these leading dimensions (k, k, n) the routine reads a and w
-    // and writes c only inside the slices; c is borrowed mutably, so it aliases neither input.
+    // dimension within i32, so with these leading dimensions (k or n for w, k for a, n for c) the
+    // routine reads a and w and writes c only inside the slices; c is borrowed mutably, so it aliases neither input.
     // Every scalar argument points at a live local, read during the call only.
     unsafe {
         crate::sgemm::sgemm_(
-            b"T".as_ptr().cast(),
+            trans_w.as_ptr().cast(),
             b"N".as_ptr().cast(),
             &rows,
             &cols,
             &ki,
             &1.0,
             w.as_ptr(),
-            &ki,
+            &ld_w,
             a.as_ptr(),
             &ki,
             &beta,

@@ -12,9 +12,19 @@ pub(super) trait Elem: Copy + Default {
     fn store(f: f32) -> Self;
     /// A layer's weights at this precision.
     fn weights(d: &Dense) -> &[Self];
-    /// c [m, n] (+)= a [m, k] · wᵀ, w [n, k] row-major; panics unless the slices have these
-    /// lengths.
-    fn gemm(a: &[Self], w: &[Self], c: &mut [f32], m: usize, n: usize, k: usize, accumulate: bool);
+    /// c [m, n] (+)= a [m, k] · wᵀ, w [n, k] row-major, or [k, n] where `w_in_out` (f32 only);
+    /// panics unless the slices have these lengths.
+    #[allow(clippy::too_many_arguments)]
+    fn gemm(
+        a: &[Self],
+        w: &[Self],
+        w_in_out: bool,
+        c: &mut [f32],
+        m: usize,
+        n: usize,
+        k: usize,
+        accumulate: bool,
+    );
 }
 
 impl Elem for f32 {
@@ -25,8 +35,17 @@ impl Elem for f32 {
     fn weights(d: &Dense) -> &[f32] {
         &d.w32
     }
-    fn gemm(a: &[f32], w: &[f32], c: &mut [f32], m: usize, n: usize, k: usize, accumulate: bool) {
-        blas::sgemm(a, w, c, m, n, k, accumulate)
+    fn gemm(
+        a: &[f32],
+        w: &[f32],
+        w_in_out: bool,
+        c: &mut [f32],
+        m: usize,
+        n: usize,
+        k: usize,
+        accumulate: bool,
+    ) {
+        blas::sgemm(a, w, w_in_out, c, m, n, k, accumulate)
     }
 }
 
@@ -45,7 +64,17 @@ impl Elem for Bf16 {
     fn weights(d: &Dense) -> &[Bf16] {
         &d.w16
     }
-    fn gemm(a: &[Bf16], w: &[Bf16], c: &mut [f32], m: usize, n: usize, k: usize, accumulate: bool) {
+    fn gemm(
+        a: &[Bf16],
+        w: &[Bf16],
+        w_in_out: bool,
+        c: &mut [f32],
+        m: usize,
+        n: usize,
+        k: usize,
+        accumulate: bool,
+    ) {
+        debug_assert!(!w_in_out, "bf16 weights are stored [out, in]");
         blas::gemm_bf16(a, w, c, m, n, k, accumulate)
     }
 }

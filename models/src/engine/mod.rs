@@ -24,6 +24,7 @@ use tch::{nn, Kind, Tensor};
 
 use crate::config::TokenShape;
 use crate::prior::Prior;
+use crate::sgemm;
 use crate::transformer::{Block, Stack};
 use crate::vqvae::VqVae;
 
@@ -39,9 +40,13 @@ fn floats(t: &Tensor) -> Vec<f32> {
         .expect("a float tensor converts to Vec<f32>")
 }
 
-/// The weights of one layer at both precisions' layouts: [out, in] row-major, as stored.
+/// The weights of one layer at the precision in use. bf16: [out, in] row-major, as stored. f32: in
+/// the layout the process's `sgemm_` multiplies fastest (`w32_in_out`): [in, out] under the gemm
+/// kernel, whose kernels run that product (BLAS's `NN`) at 2–3× MKL's at every batch size but the
+/// stored layout's (`TN`) below MKL's under 64 rows; [out, in] under MKL.
 struct Dense {
     w32: Vec<f32>,
+    w32_in_out: bool,
     w16: Vec<Bf16>,
     b: Vec<f32>,
     input: usize,
@@ -57,13 +62,18 @@ impl Dense {
     fn from_parts(w: &Tensor, b: Option<&Tensor>, kind: Kind) -> Self {
         let size = w.size();
         let (output, input) = (size[0] as usize, size[1] as usize);
-        let w = floats(w);
+        let in_out = kind != Kind::BFloat16 && sgemm::kernel() == sgemm::Kernel::Gemm;
         let (w32, w16) = match kind {
-            Kind::BFloat16 => (Vec::new(), w.iter().map(|&v| Bf16::store(v)).collect()),
-            _ => (w, Vec::new()),
+            Kind::BFloat16 => (
+                Vec::new(),
+                floats(w).iter().map(|&v| Bf16::store(v)).collect(),
+            ),
+            _ if in_out => (floats(&w.transpose(0, 1)), Vec::new()),
+            _ => (floats(w), Vec::new()),
         };
         Self {
             w32,
+            w32_in_out: in_out,
             w16,
             b: b.map_or(vec![0.0; output], floats),
             input,
@@ -77,6 +87,7 @@ impl Dense {
         S::gemm(
             &x.data,
             S::weights(self),
+            self.w32_in_out,
             c,
             x.rows,
             self.output,
