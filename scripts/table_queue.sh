@@ -89,7 +89,7 @@ bash scripts/row_queue.sh hopper-mod-medium 12000 8000 auto
 # for the four instead of 9 to their full lengths), then builds their medium-replay datasets, since the buffers
 # live in runs/ only. The rows follow at the end of the plan.
 reruns="lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000:medium lmap/HopperHighNoise-v0:sac-hopper-high-s0-rerun:300000:medium"
-reruns="$reruns lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0-rerun:250000:medium lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0-rerun:500000:medium"
+reruns="$reruns lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0-rerun:400000:medium lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0-rerun:500000:medium"
 exec 5>runs/.sac-rerun.lock
 if flock -n 5; then
   if bash scripts/sac_queue.sh "$reruns"; then
