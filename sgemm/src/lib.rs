@@ -2,9 +2,10 @@
 //! of training and of the reference graph) and the inference engine's alike.
 //!
 //! libtorch_cpu carries MKL and calls its `sgemm_` through the dynamic linker. MKL chooses its
-//! kernels by the CPU's vendor: on an AMD EPYC with AVX-512 it runs AVX2 kernels, about 65 GFLOP/s
-//! on one core where the gemm crate's AVX-512 kernels reach 130–150 (family-26 EPYC, 2026-12-25;
-//! `cargo bench -p lmap-models --bench models` prints both, and a training step with each). So
+//! kernels by the CPU's vendor: on an AMD EPYC with AVX-512 it runs AVX2 kernels, 65–80 GFLOP/s on
+//! one core where the gemm crate's AVX-512 kernels reach 130–194 (family-26 EPYC, 2026-12-25;
+//! `cargo bench -p lmap-models --bench sgemm` prints both per shape, `--bench models` a training
+//! step and a decoder pass with each). So
 //! lmap's binaries define `sgemm_` here and export it (build.rs: `--export-dynamic-symbol`): the
 //! dynamic linker binds libtorch's calls to it as well, and each call runs on the [`Kernel`] chosen
 //! once per process: gemm where the CPU is not Intel's and has AVX-512F, MKL elsewhere (Intel's
