@@ -90,6 +90,12 @@ bash scripts/row_queue.sh hopper-mod-medium 12000 8000 auto
 # live in runs/ only. The rows follow at the end of the plan.
 reruns="lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000:medium lmap/HopperHighNoise-v0:sac-hopper-high-s0-rerun:300000:medium"
 reruns="$reruns lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0-rerun:400000:medium lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0-rerun:500000:medium"
+# The same worker then goes on with the two runs the medium-expert rows wait on (about 6.5 core-hours), while the
+# other trains rows: at the end of the plan they would leave a core idle. hopper-mod's rerun goes on to 300k (its
+# medium-replay data is built by then from its buffer up to its medium step); the committed walker2d-high run
+# (stopped at 370k; best sampled since its 330k medium: 1,678.5) goes on to 1M from its resume point, each for a
+# checkpoint at >= 2x its medium return (issue #19's rule).
+tails="lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000 lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0:1000000"
 exec 5>runs/.sac-rerun.lock
 if flock -n 5; then
   if bash scripts/sac_queue.sh "$reruns"; then
@@ -100,6 +106,9 @@ if flock -n 5; then
   else
     echo "$(date -u +%T) SAC reruns failed (the rest of the queue goes on)"
   fi
+  exec 5>&- # the medium-replay rows may start on the other worker
+  flock runs/.sac-tails.lock bash scripts/sac_queue.sh "$tails" ||
+    echo "$(date -u +%T) SAC runs for the medium-expert rows failed (the rest of the queue goes on)"
 fi
 exec 5>&-
 
@@ -128,16 +137,14 @@ for run in hopper-mod hopper-high walker2d-mod walker2d-high; do
   fi
   bash scripts/row_queue.sh "$run-medium-replay" 12000 8000 auto
 done
-# hopper-mod's rerun then goes on to 300k (one worker), for medium-expert.
-flock runs/.sac-rerun.lock bash scripts/sac_queue.sh "lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000"
+# The medium-expert rows: the SAC runs above must have stopped (on a machine where no worker ran them, the first
+# worker here runs them; every item resumes or is skipped).
+flock runs/.sac-tails.lock bash scripts/sac_queue.sh "$tails"
 # hopper-mod-medium-expert: the rerun's medium and best checkpoints, the best at >= 2x the medium's return.
 data hopper-mod-medium-expert build --run-dir runs/sac-hopper-mod-s0-rerun --kind medium-expert --steps 150000 --seed 0
 if expert_at_twice_medium hopper-mod-medium-expert; then
   bash scripts/row_queue.sh hopper-mod-medium-expert 12000 8000 auto
 fi
-# walker2d-high-medium-expert: the committed run (stopped at 370k; best sampled since its 330k medium: 1,678.5) goes on
-# to 1M steps from its resume point, one worker (about 4.5 core-hours), for a checkpoint at >= 2x its medium return.
-flock runs/.sac-rerun.lock bash scripts/sac_queue.sh "lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0:1000000"
 data walker2d-high-medium-expert build --run-dir runs/sac-walker2d-high-s0 --kind medium-expert --steps 150000 --seed 0
 if expert_at_twice_medium walker2d-high-medium-expert; then
   bash scripts/row_queue.sh walker2d-high-medium-expert 12000 8000 auto
