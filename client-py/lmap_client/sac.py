@@ -82,6 +82,18 @@ def medium_in_buffer(run_dir: Path, window: tuple[float, float]) -> bool:
     return pick["medium"] is not None and pick["medium"]["step"] < pick["last_step"]
 
 
+def use_fused_adam(model) -> None:  # type: ignore[no-untyped-def]
+    """Switch a SAC model's three Adam optimisers (actor, critic, entropy coefficient) to torch's fused kernel:
+    the same update rule and state, computed in one call instead of SB3's default per-tensor Python loop, which
+    was about 12 % of a step (py-spy, Walker2d). Applied after creating or loading, so resumed runs get it too."""
+    for opt in (model.actor.optimizer, model.critic.optimizer, getattr(model, "ent_coef_optimizer", None)):
+        if opt is None:
+            continue
+        for group in opt.param_groups:
+            group["foreach"], group["fused"] = None, True
+        opt.defaults["fused"] = True
+
+
 def train_sac(env_id: str, run_dir: Path, total_steps: int, seed: int, checkpoint_every: int,
               eval_episodes: int, learning_starts: int, until_medium: tuple[float, float] | None = None) -> None:
     """``until_medium``: stop at the first checkpoint whose saved buffer holds the medium one (window as
@@ -127,6 +139,7 @@ def train_sac(env_id: str, run_dir: Path, total_steps: int, seed: int, checkpoin
             "algorithm": "SAC (stable-baselines3 defaults)",
         }, indent=2))
 
+    use_fused_adam(model)
     started = time.time()
     start_steps = model.num_timesteps
 

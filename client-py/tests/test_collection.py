@@ -215,3 +215,40 @@ def test_until_medium_stops_once_the_saved_buffer_holds_the_medium_checkpoint(tm
     assert len((run / "progress.jsonl").read_text().splitlines()) == 2
     with pytest.raises(ValueError, match="until_medium: lmap/HIVTreatment-v0 has no frozen expert reference"):
         train_sac(total_steps=300, **{**args, "env_id": "lmap/HIVTreatment-v0", "run_dir": tmp_path / "hiv"})
+
+
+def test_fused_adam_gives_the_default_update_and_survives_a_resume(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("stable_baselines3")
+    import copy
+
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import SAC
+
+    from lmap_client.sac import train_sac, use_fused_adam
+
+    env = gym.make("lmap/HopperNoNoise-v0")
+    model = SAC("MlpPolicy", env, seed=0, learning_starts=0, batch_size=64, device="cpu")
+    model.learn(total_timesteps=100)  # fills the buffer and initialises the optimisers' state
+    fused = copy.deepcopy(model)
+    use_fused_adam(fused)
+    assert all(g["fused"] for opt in (fused.actor.optimizer, fused.critic.optimizer, fused.ent_coef_optimizer)
+               for g in opt.param_groups)
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    for m in (model, fused):  # the same 20 gradient steps: the same batches and action noise
+        np.random.seed(1)
+        torch.manual_seed(1)
+        m.train(gradient_steps=20, batch_size=64)
+    assert not all(torch.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True))
+    for a, b in zip(model.policy.parameters(), fused.policy.parameters(), strict=True):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6)
+
+    run = tmp_path / "run"
+    args = {"env_id": "lmap/HopperNoNoise-v0", "run_dir": run, "seed": 0, "checkpoint_every": 200,
+            "eval_episodes": 1, "learning_starts": 100}
+    train_sac(total_steps=200, **args)
+    train_sac(total_steps=400, **args)  # resumed: SAC.load builds default optimisers, use_fused_adam switches them
+    saved = SAC.load(run / "model.zip", device="cpu")
+    for opt in (saved.actor.optimizer, saved.critic.optimizer, saved.ent_coef_optimizer):
+        assert all(g["fused"] for g in opt.param_groups)
