@@ -90,7 +90,7 @@ bash scripts/row_queue.sh hopper-mod-medium 12000 8000 auto
 # live in runs/ only. The rows follow at the end of the plan.
 reruns="lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000:medium lmap/HopperHighNoise-v0:sac-hopper-high-s0-rerun:300000:medium"
 reruns="$reruns lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0-rerun:400000:medium lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0-rerun:500000:medium"
-# The same worker then goes on with the two runs the medium-expert rows wait on (about 6.5 core-hours), while the
+# The same worker then goes on with the two runs the medium-expert rows wait on (760k steps, about 3.5 core-hours), while the
 # other trains rows: at the end of the plan they would leave a core idle. hopper-mod's rerun goes on to 300k (its
 # medium-replay data is built by then from its buffer up to its medium step); the committed walker2d-high run
 # (stopped at 370k; best sampled since its 330k medium: 1,678.5) goes on to 1M from its resume point, each for a
