@@ -191,6 +191,19 @@ def save_resume(algo, out: Path, state: dict) -> None:
             old.unlink()
 
 
+def preloaded_libraries() -> str | None:
+    """LD_PRELOAD, each library under the working directory (the repository root, where the queues run) named
+    relative to it: the record says which build ran, not where this machine keeps it."""
+    here = Path.cwd().resolve()
+
+    def name(lib: str) -> str:
+        path = Path(lib).resolve()
+        return str(path.relative_to(here)) if path.is_relative_to(here) else lib
+
+    value = os.environ.get("LD_PRELOAD")
+    return ":".join(name(lib) for lib in value.split(":") if lib) if value else None
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algo", required=True, choices=["bc", "iql", "cql"])
@@ -305,7 +318,7 @@ def main() -> int:
                      "python": platform.python_version()},
         "threads": {"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
         # lmap's sgemm_ when the queue preloads it (scripts/sgemm_preload.sh): the kernels torch's products ran on.
-        "ld_preload": os.environ.get("LD_PRELOAD") or None,
+        "ld_preload": preloaded_libraries(),
         "command": " ".join(sys.argv),
         "wall_budget_s": args.wall_seconds,
         "cpu_budget_s": args.cpu_seconds,
