@@ -89,7 +89,7 @@ bash scripts/row_queue.sh hopper-mod-medium 12000 8000 auto
 # for the four instead of 9 to their full lengths), then builds their medium-replay datasets, since the buffers
 # live in runs/ only. The rows follow at the end of the plan.
 reruns="lmap/HopperModNoise-v0:sac-hopper-mod-s0-rerun:300000:medium lmap/HopperHighNoise-v0:sac-hopper-high-s0-rerun:300000:medium"
-reruns="$reruns lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0-rerun:600000:medium lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0-rerun:500000:medium"
+reruns="$reruns lmap/Walker2dModNoise-v0:sac-walker2d-mod-s0-rerun:600000:medium lmap/Walker2dHighNoise-v0:sac-walker2d-high-s0-rerun:700000:medium"
 # The same worker then goes on with the two runs the medium-expert rows wait on (760k steps, about 3.5 core-hours), while the
 # other trains rows: at the end of the plan they would leave a core idle. hopper-mod's rerun goes on to 300k (its
 # medium-replay data is built by then from its buffer up to its medium step); the committed walker2d-high run
